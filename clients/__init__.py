@@ -1,0 +1,1 @@
+"""Clients of the reward service: Python client, reward wrappers, sim workers, SAC."""

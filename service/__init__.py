@@ -1,0 +1,1 @@
+"""The reward-metric service: HTTP and Zenoh front ends over the model repository."""

@@ -1,0 +1,1 @@
+"""Training of goal metrics (DPN and the baselines) into the model repository."""
