@@ -1,0 +1,249 @@
+"""`dpn collect`: random-interaction episodes into a dataset folder (see sim/dataset.py).
+
+Each episode puts the block at a random position (it stays there), resets the arm to a random pose
+and applies T uniformly random actions, keeping the T+1 frames around them. Episode i is generated
+from `SeedSequence([seed, i])` alone, so a dataset is the same whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+import sim  # registers the envs
+from sim.dataset import MANIFEST, DatasetError, DatasetWriter, ShardInfo, write_shard
+
+# Name on the command line -> (gymnasium id, constructor kwargs that collection always passes).
+# task=None: a new random target every episode.
+ENVS: dict[str, tuple[str, dict[str, Any]]] = {
+    "reacher": (sim.REACHER_ID, {"task": None}),
+}
+
+
+@dataclass
+class CollectConfig:
+    """Collect random-interaction episodes into a dataset folder."""
+
+    env: str = "reacher"
+    """environment to collect from (one of: reacher)"""
+    episodes: int = 30000
+    """number of episodes (the paper collects 30000 for reaching)"""
+    length: int = 10
+    """random actions per episode, T; each episode keeps T+1 frames"""
+    size: int = 64
+    """side of the square frames, in pixels (16..128)"""
+    seed: int = 0
+    """base seed; episode i depends only on (seed, i)"""
+    workers: int = 1
+    """worker processes, each rendering its own env"""
+    out: Path = Path("data/reacher")
+    """dataset folder to create"""
+    overwrite: bool = False
+    """replace `out` if it already holds a dataset"""
+    shard_episodes: int = 250
+    """episodes per shard file"""
+
+
+@dataclass(frozen=True)
+class _ShardJob:
+    """Everything a worker needs to write one shard; picklable for spawned processes."""
+
+    env_id: str
+    env_kwargs: tuple[tuple[str, Any], ...]
+    seed: int
+    length: int
+    start: int
+    stop: int
+    index: int
+    staging: Path
+
+
+_ENV_CACHE: dict[tuple[str, tuple[tuple[str, Any], ...]], Any] = {}
+
+
+def _env(env_id: str, env_kwargs: tuple[tuple[str, Any], ...]) -> Any:
+    """One env per process and configuration: building it (and its GL context) is the slow part."""
+    key = (env_id, env_kwargs)
+    if key not in _ENV_CACHE:
+        _ENV_CACHE[key] = gymnasium.make(env_id, disable_env_checker=True, **dict(env_kwargs)).unwrapped
+    return _ENV_CACHE[key]
+
+
+def _close_envs() -> None:
+    while _ENV_CACHE:
+        _ENV_CACHE.popitem()[1].close()
+
+
+def episode_rngs(seed: int, index: int) -> tuple[int, np.random.Generator]:
+    """(reset seed, action generator) of episode `index`: derived from (seed, index) only."""
+    env_seq, action_seq = np.random.SeedSequence([seed, index]).spawn(2)
+    return int(env_seq.generate_state(1)[0]), np.random.default_rng(action_seq)
+
+
+def collect_episode(env: Any, seed: int, index: int, length: int) -> dict[str, np.ndarray]:
+    """One episode of uniformly random actions: T actions and the T+1 frames, states and positions."""
+    reset_seed, rng = episode_rngs(seed, index)
+    env.reset(seed=reset_seed)
+    space = env.action_space
+    actions = rng.uniform(space.low, space.high, size=(length, *space.shape)).astype(np.float32)
+    frames, states, true_pos = [env.render()], [env.state()], [env.true_positions()]
+    for action in actions:
+        env.step(action)
+        frames.append(env.render())
+        states.append(env.state())
+        true_pos.append(env.true_positions())
+    return {
+        "images": np.stack(frames),
+        "actions": actions,
+        "states": np.stack(states).astype(np.float32),
+        "true_pos": np.stack(true_pos).astype(np.float32),
+        "target_pos": np.asarray(env.target, dtype=np.float32),
+    }
+
+
+def _collect_shard(job: _ShardJob, progress: Callable[[int], None] | None = None) -> ShardInfo:
+    env = _env(job.env_id, job.env_kwargs)
+    episodes = []
+    for index in range(job.start, job.stop):
+        episodes.append(collect_episode(env, job.seed, index, job.length))
+        if progress is not None:
+            progress(1)
+    arrays = {name: np.stack([ep[name] for ep in episodes]) for name in episodes[0]}
+    return write_shard(job.staging, job.index, arrays)
+
+
+def _validate(cfg: CollectConfig) -> None:
+    if cfg.env not in ENVS:
+        raise ValueError(f"--env must be one of {sorted(ENVS)}, got {cfg.env!r}")
+    for flag, value, low in (
+        ("--episodes", cfg.episodes, 1),
+        ("--length", cfg.length, 1),
+        ("--workers", cfg.workers, 1),
+        ("--shard-episodes", cfg.shard_episodes, 1),
+        ("--seed", cfg.seed, 0),
+    ):
+        if value < low:
+            raise ValueError(f"{flag} must be >= {low}, got {value}")
+    if not 16 <= cfg.size <= 128:
+        raise ValueError(f"--size must be in [16, 128], got {cfg.size}")
+    out = cfg.out.resolve()
+    # --overwrite replaces a dataset; refusing other folders keeps a typo such as `--out .` harmless.
+    if cfg.overwrite and out.is_dir() and any(out.iterdir()) and not (out / MANIFEST).is_file():
+        raise DatasetError(f"{out}: not a dataset folder (no {MANIFEST}), refusing to overwrite it")
+
+
+def collect(cfg: CollectConfig) -> dict[str, Any]:
+    """Write the dataset described by `cfg`; returns a summary (path, counts, bytes, seconds)."""
+    _validate(cfg)
+    started = time.perf_counter()
+    env_id, fixed_kwargs = ENVS[cfg.env]
+    env_kwargs = {**fixed_kwargs, "image_size": cfg.size}
+    probe: Any = gymnasium.make(env_id, disable_env_checker=True, **env_kwargs).unwrapped  # never renders
+    meta: dict[str, Any] = {
+        "env": cfg.env,  # the --env name
+        "env_id": env_id,  # gymnasium.make(meta["env_id"], **meta["env_kwargs"]) rebuilds the env
+        "env_kwargs": env_kwargs,
+        "episodes": cfg.episodes,
+        "length": cfg.length,
+        "image_size": cfg.size,
+        "action_dim": int(probe.action_space.shape[0]),
+        "state_dim": int(probe.state().shape[0]),
+        "true_pos_names": list(probe.TRUE_POS_NAMES),
+        "dt": float(probe.dt),
+        "seed": cfg.seed,
+        "shard_episodes": cfg.shard_episodes,
+        "policy": "uniform random actions in the action space",
+        "seeding": "episode i: SeedSequence([seed, i]).spawn(2) -> (reset seed, action generator)",
+    }
+    probe.close()
+
+    frozen_kwargs = tuple(sorted(env_kwargs.items()))
+    bounds = range(0, cfg.episodes, cfg.shard_episodes)
+    with DatasetWriter(cfg.out.resolve(), overwrite=cfg.overwrite) as writer:
+        jobs = [
+            _ShardJob(
+                env_id,
+                frozen_kwargs,
+                cfg.seed,
+                cfg.length,
+                start,
+                min(start + cfg.shard_episodes, cfg.episodes),
+                i,
+                writer.staging,
+            )
+            for i, start in enumerate(bounds)
+        ]
+        bar = tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.env}", mininterval=0.5, file=sys.stderr)
+        with bar:
+            workers = min(cfg.workers, len(jobs))
+            if workers == 1:
+                try:
+                    for job in jobs:
+                        writer.add(_collect_shard(job, progress=bar.update))
+                finally:
+                    _close_envs()
+            else:
+                # spawn: a forked child would inherit the parent's GL/EGL state, which is not fork-safe.
+                context = multiprocessing.get_context("spawn")
+                with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                    futures = {pool.submit(_collect_shard, job): job for job in jobs}
+                    try:
+                        for future in as_completed(futures):
+                            writer.add(future.result())
+                            bar.update(futures[future].stop - futures[future].start)
+                    except BaseException:
+                        pool.shutdown(wait=True, cancel_futures=True)
+                        raise
+        path = writer.commit(meta)
+    size_bytes = sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+    return {
+        "path": str(path),
+        "episodes": cfg.episodes,
+        "frames": cfg.episodes * (cfg.length + 1),
+        "image_size": cfg.size,
+        "shards": len(jobs),
+        "bytes": size_bytes,
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    raise AssertionError("unreachable")
+
+
+def main(argv: list[str]) -> int:
+    try:
+        cfg = tyro.cli(CollectConfig, args=argv, prog="dpn collect", description=__doc__)
+    except SystemExit as exc:  # --help (0) or a usage error (2), already printed by tyro
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        summary = collect(cfg)
+    except (DatasetError, ValueError) as exc:
+        print(f"dpn collect: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dpn collect: interrupted; nothing was written to --out", file=sys.stderr)
+        return 130
+    s = summary
+    print(
+        f"wrote {s['path']}: {s['episodes']} episodes, {s['frames']} frames of "
+        f"{s['image_size']}x{s['image_size']} in {s['shards']} shards, "
+        f"{_human_bytes(s['bytes'])} on disk, {s['seconds']:.1f} s "
+        f"({s['frames'] / s['seconds']:.0f} frames/s)"
+    )
+    return 0

@@ -1,0 +1,5 @@
+"""Subcommands of the simulation part."""
+
+COMMANDS = {
+    "collect": ("sim.collect", "collect random-interaction episodes into a dataset folder"),
+}

@@ -1,0 +1,216 @@
+"""dpn/Reacher-v0: API conformance, determinism, visibility and action recoverability."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+
+import sim
+from sim.reacher import (
+    FOREARM,
+    NUM_TASKS,
+    RANDOM_TARGET_RADII,
+    TASK_TARGETS,
+    UPPER_ARM,
+    ReacherEnv,
+    inverse_kinematics,
+)
+
+VIEW = 0.5  # metres across the image (orthographic camera fovy in the XML)
+
+
+@pytest.fixture
+def env():
+    env = ReacherEnv(image_size=64)
+    yield env
+    env.close()
+
+
+def _pixel(xy: np.ndarray, size: int) -> tuple[int, int]:
+    """(row, col) of a world point in the top-down image: image up is +y, right is +x."""
+    col = int((xy[0] + VIEW / 2) / VIEW * size)
+    row = int((VIEW / 2 - xy[1]) / VIEW * size)
+    return row, col
+
+
+def test_registered_and_made():
+    env = gymnasium.make(sim.REACHER_ID, image_size=32)
+    assert env.spec is not None and env.spec.max_episode_steps == 50
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (6,) and obs.dtype == np.float32
+    assert env.action_space.shape == (2,)
+    assert {"goal_distance", "fingertip"} <= set(info)
+    frame = env.render()
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8
+    env.close()
+
+
+def test_env_checkers_pass_without_warnings():
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gymnasium.make(sim.REACHER_ID)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env.unwrapped)
+        sb3_check_env(env)
+    env.close()
+
+
+def test_observation_layout_reward_and_info(env):
+    env.reset(seed=3)
+    obs, reward, terminated, truncated, info = env.step(np.array([0.5, -0.5], dtype=np.float32))
+    qpos, qvel = env.state()[:2], env.state()[2:]
+    np.testing.assert_allclose(obs, np.concatenate([np.cos(qpos), np.sin(qpos), qvel]), atol=1e-6)
+    np.testing.assert_allclose(info["fingertip"], env.fingertip())
+    assert info["goal_distance"] == pytest.approx(
+        float(np.linalg.norm(env.fingertip() - env.target)), abs=1e-6
+    )
+    assert reward == -info["goal_distance"]
+    assert not terminated and not truncated
+
+
+def test_deterministic_under_seed():
+    envs = [ReacherEnv(image_size=32), ReacherEnv(image_size=32)]
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(8, 2)).astype(np.float32)
+    runs = []
+    for e in envs:
+        obs, _ = e.reset(seed=123)
+        frames, observations = [e.render()], [obs]
+        for a in actions:
+            observations.append(e.step(a)[0])
+            frames.append(e.render())
+        runs.append((np.stack(observations), np.stack(frames), e.target))
+        e.close()
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    np.testing.assert_array_equal(runs[0][2], runs[1][2])
+    other = ReacherEnv(image_size=32)
+    obs, _ = other.reset(seed=124)
+    assert not np.array_equal(obs, runs[0][0][0])
+    other.close()
+
+
+def test_reset_distribution(env):
+    targets, qpos = [], []
+    for seed in range(40):
+        env.reset(seed=seed)
+        targets.append(env.target)
+        qpos.append(env.state()[:2])
+        np.testing.assert_array_equal(env.state()[2:], 0.0)
+    radii = np.linalg.norm(np.array(targets), axis=1)
+    low, high = RANDOM_TARGET_RADII
+    assert np.all((radii >= low - 1e-6) & (radii <= high + 1e-6))
+    assert len({tuple(t) for t in targets}) == 40  # a new target every episode
+    q = np.array(qpos)
+    assert q.min() >= -np.pi and q.max() <= np.pi and q.std() > 1.0
+
+
+def test_image_changes_when_arm_moves(env):
+    env.reset(seed=1)
+    before = env.render()
+    env.step(np.array([1.0, 1.0], dtype=np.float32))
+    after = env.render()
+    assert before.shape == (64, 64, 3) and before.dtype == np.uint8
+    assert np.count_nonzero(np.any(before != after, axis=-1)) > 20
+
+
+def test_fingertip_and_block_are_visible_where_they_are(env):
+    """The camera frames the workspace: the fingertip's and the block's colours sit at their positions."""
+    for seed in range(10):
+        env.reset(seed=seed)
+        frame = env.render().astype(int)
+        r, c = _pixel(env.fingertip(), 64)
+        red, green, blue = frame[r, c]
+        assert green > red + 60 and green > blue + 60, f"seed {seed}: fingertip pixel {frame[r, c]}"
+    # Block alone: move the arm so that it points away from the target.
+    env.reset(seed=0)
+    away = np.arctan2(env.target[1], env.target[0]) + np.pi
+    env.set_state([away, 0.0], [0.0, 0.0])
+    frame = env.render().astype(int)
+    r, c = _pixel(env.target, 64)
+    red, green, blue = frame[r, c]
+    assert red > green + 80 and red > blue + 80, f"block pixel {frame[r, c]}"
+
+
+def test_tasks_are_fixed_and_reachable():
+    assert NUM_TASKS >= 10 and len({tuple(t) for t in TASK_TARGETS}) == NUM_TASKS
+    radii = np.linalg.norm(TASK_TARGETS, axis=1)
+    assert np.all(radii > abs(FOREARM - UPPER_ARM) + 0.01) and np.all(radii < UPPER_ARM + FOREARM - 0.01)
+    env = ReacherEnv(task=0, image_size=16)
+    for task in range(NUM_TASKS):
+        env.task = task
+        env.reset(seed=task)
+        np.testing.assert_allclose(env.target, TASK_TARGETS[task], atol=1e-6)
+        env.set_state(inverse_kinematics(env.target), [0.0, 0.0])
+        assert np.linalg.norm(env.fingertip() - env.target) < 1e-5
+    env.close()
+
+
+def test_goal_image_matches_goal_pose_and_leaves_episode_alone():
+    env, twin = ReacherEnv(task=4, image_size=48), ReacherEnv(task=4, image_size=48)
+    for e in (env, twin):
+        e.reset(seed=7)
+        e.step(np.array([0.3, -0.8], dtype=np.float32))
+    state, frame = env.state(), env.render()
+    goal = env.goal_image()
+    assert goal.shape == (48, 48, 3) and goal.dtype == np.uint8
+    # The episode is untouched: same state, same frame, and the next step matches a twin's.
+    np.testing.assert_array_equal(env.state(), state)
+    np.testing.assert_array_equal(env.render(), frame)
+    action = np.array([-0.5, 0.5], dtype=np.float32)
+    np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
+    # At the goal pose with zero velocity, the frame is the goal image and the distance is ~0.
+    env.set_state(env.goal_qpos(), [0.0, 0.0])
+    np.testing.assert_array_equal(env.render(), goal)
+    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["goal_distance"] < 1e-4
+    assert not np.array_equal(goal, frame)
+    env.close()
+    twin.close()
+
+
+def test_action_recoverable_from_two_frames(env):
+    """Overdamped joints: the displacement in one step follows that step's torque almost exactly."""
+    rng = np.random.default_rng(0)
+    actions, moves = [], []
+    for seed in range(30):
+        env.reset(seed=seed)
+        for _ in range(10):
+            action = rng.uniform(-1, 1, size=2).astype(np.float32)
+            q0 = env.state()[:2]
+            env.step(action)
+            actions.append(action)
+            moves.append(env.state()[:2] - q0)
+    a, d = np.array(actions), np.array(moves)
+    for joint in range(2):
+        corr = np.corrcoef(a[:, joint], d[:, joint])[0, 1]
+        assert corr >= 0.9, f"joint {joint}: corr(action, displacement) = {corr:.3f}"
+    assert 0.2 < np.abs(d).max() < 0.6  # visible (about 0.4 rad at full torque), not wild
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"task": -1}, "task"),
+        ({"task": NUM_TASKS}, "task"),
+        ({"task": 1.5}, "task"),
+        ({"task": True}, "task"),
+        ({"image_size": 15}, "image_size"),
+        ({"image_size": 129}, "image_size"),
+        ({"image_size": "64"}, "image_size"),
+        ({"render_mode": "human"}, "render_mode"),
+        ({"frame_skip": 0}, "frame_skip"),
+    ],
+)
+def test_bad_constructor_args(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        ReacherEnv(**kwargs)
+
+
+def test_bad_task_message_names_the_range():
+    with pytest.raises(ValueError, match=rf"\[0, {NUM_TASKS - 1}\]"):
+        gymnasium.make(sim.REACHER_ID, task=NUM_TASKS)
