@@ -1,0 +1,157 @@
+"""What every router shares: the live service injected with Depends, admin auth, body and reply codecs."""
+
+from __future__ import annotations
+
+import secrets
+from dataclasses import dataclass
+from typing import Annotated, Any, TypeVar
+
+import numpy as np
+from anyio import to_thread
+from fastapi import Depends, Request, Response
+from pydantic import BaseModel, ValidationError
+
+from metric.wire import NPY_MEDIA_TYPE, WireError, decode_npy, decode_png, decode_png_batch, encode_npy
+from service.api.schemas import ErrorBody
+from service.errors import ServiceError
+from service.goals import GoalStore
+from service.inference import Inference
+from service.metrics import Metrics
+from service.registry import Registry, ServedVersion
+from service.settings import Settings
+
+M = TypeVar("M", bound=BaseModel)
+
+
+@dataclass
+class Service:
+    """The parts one running service is made of (held in app.state.service)."""
+
+    settings: Settings
+    metrics: Metrics
+    goals: GoalStore
+    registry: Registry
+    inference: Inference
+
+
+def get_service(request: Request) -> Service:
+    service: Service = request.app.state.service
+    return service
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]
+
+
+def require_admin(request: Request, service: ServiceDep) -> None:
+    """401 unless the request carries `Authorization: Bearer <admin_token>`."""
+    token = service.settings.admin_token
+    if token is None:
+        raise ServiceError(401, "admin calls are disabled: the server has no DPN_ADMIN_TOKEN")
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not given:
+        raise ServiceError(401, "this call needs an 'Authorization: Bearer <token>' header")
+    if not secrets.compare_digest(given.strip().encode(), token.get_secret_value().encode()):
+        raise ServiceError(401, "the bearer token is wrong")
+
+
+AdminDep = Depends(require_admin)
+
+
+def body_kind(request: Request) -> str:
+    """'json' or 'npy' by Content-Type; 415 for anything else."""
+    content_type = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    if content_type == "application/json":
+        return "json"
+    if content_type == NPY_MEDIA_TYPE:
+        return "npy"
+    raise ServiceError(
+        415, f"Content-Type {content_type!r} is not accepted: use application/json or {NPY_MEDIA_TYPE}"
+    )
+
+
+def parse_json(raw: bytes, schema: type[M]) -> M:
+    try:
+        return schema.model_validate_json(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "body"
+        raise ServiceError(422, f"field {where!r}: {first['msg']}") from exc
+
+
+def parse_npy(raw: bytes, what: str = "body") -> np.ndarray:
+    try:
+        return decode_npy(raw)
+    except WireError as exc:
+        raise ServiceError(400, f"{what}: {exc}") from exc
+
+
+async def decode_pngs(texts: list[str], what: str, max_batch: int) -> np.ndarray:
+    """Base64 PNGs -> uint8 [N, H, W, 3], decoded in a worker thread (it is CPU work)."""
+    if len(texts) > max_batch:
+        raise ServiceError(413, f"batch of {len(texts)} images is over max_batch {max_batch}; split it")
+    try:
+        return await to_thread.run_sync(decode_png_batch, texts, what)
+    except WireError as exc:
+        raise ServiceError(400, str(exc)) from exc
+
+
+def decode_one_png(text: str, what: str) -> np.ndarray:
+    try:
+        return decode_png(text, what)
+    except WireError as exc:
+        raise ServiceError(400, str(exc)) from exc
+
+
+def wants_npy(request: Request) -> bool:
+    return NPY_MEDIA_TYPE in request.headers.get("accept", "")
+
+
+def version_headers(served: ServedVersion) -> dict[str, str]:
+    return {"X-Model-Name": served.name, "X-Model-Version": str(served.version)}
+
+
+def reply(
+    request: Request, response: Response, served: ServedVersion, body: BaseModel, array: np.ndarray
+) -> Any:
+    """The JSON body, or `array` as npy when the client accepts it; both name the version."""
+    headers = version_headers(served)
+    if wants_npy(request):
+        return Response(encode_npy(array), media_type=NPY_MEDIA_TYPE, headers=headers)
+    response.headers.update(headers)
+    return body
+
+
+def body_doc(schema: type[BaseModel], npy: str) -> dict[str, Any]:
+    """OpenAPI for a body that is either `schema` as JSON or an npy array."""
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {
+                    "schema": schema.model_json_schema(ref_template="#/components/schemas/{model}")
+                },
+                NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary", "description": npy}},
+            },
+        }
+    }
+
+
+def npy_reply_doc(description: str) -> dict[int | str, dict[str, Any]]:
+    return {
+        200: {
+            "content": {NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+            "description": description,
+        }
+    }
+
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"description": text, "model": ErrorBody}
+    for code, text in {
+        400: "bad image (size, dtype, shape, undecodable PNG)",
+        404: "unknown model, version or goal",
+        409: "pinned version not loaded, or refused",
+        413: "body over max_body_bytes, or batch over max_batch",
+        422: "JSON field missing or of the wrong type",
+    }.items()
+}

@@ -1,0 +1,87 @@
+"""`create_app(settings)`: the FastAPI app with its registry, batcher, goal store and Zenoh front end."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import torch
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from metric.wire import WireError
+from service.api import embed, goals, health, models, reward
+from service.api.deps import Service
+from service.batcher import Batcher
+from service.errors import ServiceError
+from service.goals import GoalStore
+from service.inference import Inference
+from service.metrics import Metrics
+from service.middleware import BodyLimit, RequestMetrics
+from service.registry import Registry
+from service.settings import Settings
+
+log = logging.getLogger("dpn.service")
+
+
+def build_service(settings: Settings) -> tuple[Service, Batcher]:
+    metrics = Metrics()
+    goal_store = GoalStore(settings.goals_db)
+    metrics.goals.set(len(goal_store))
+    registry = Registry(settings, goal_store, metrics)
+    batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics)
+    inference = Inference(registry, batcher, goal_store, settings.max_batch)
+    return Service(settings, metrics, goal_store, registry, inference), batcher
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The service as an ASGI app; its lifespan starts and stops the background parts."""
+    service, batcher = build_service(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.torch_threads:
+            torch.set_num_threads(settings.torch_threads)
+        batcher.start()
+        service.registry.start()
+        zenoh_server = None
+        if settings.zenoh:
+            from service.zenoh_server import ZenohServer  # zenoh is only loaded when it is used
+
+            zenoh_server = ZenohServer(settings, service.registry, service.inference, service.metrics)
+            zenoh_server.start()
+        app.state.zenoh = zenoh_server
+        try:
+            yield
+        finally:
+            if zenoh_server is not None:
+                zenoh_server.stop()
+            service.registry.stop()
+            batcher.stop()
+            service.goals.close()
+
+    app = FastAPI(
+        title="dpn-reward",
+        version="1",
+        summary="DPN goal-image rewards: embeddings and rewards from a model repository",
+        lifespan=lifespan,
+    )
+    app.state.service = service
+    app.state.batcher = batcher
+    for module in (embed, reward, goals, models):
+        app.include_router(module.router, prefix="/v1")
+    app.include_router(health.router)
+
+    @app.exception_handler(ServiceError)
+    async def service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(WireError)
+    async def wire_error(request: Request, exc: WireError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=400)
+
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestMetrics, metrics=service.metrics)  # outermost: it also counts 413s
+    return app

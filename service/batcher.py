@@ -1,0 +1,115 @@
+"""A dynamic batcher in the manner of Triton's: concurrent requests share one forward pass.
+
+Callers (the HTTP event loop, Zenoh worker threads) `submit` a block of images for a
+`ServedVersion` and get a `concurrent.futures.Future` of exactly their rows. One worker thread
+takes the first waiting block, gathers more for up to `max_delay_ms` or until `max_batch` images,
+and runs one forward pass per version among them (a block is computed by the version it was
+submitted with, so a swap never moves a request to another version). The event loop only awaits.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from typing import NamedTuple
+
+import numpy as np
+
+from service.metrics import Metrics
+from service.registry import ServedVersion
+
+log = logging.getLogger("dpn.service")
+
+
+class Block(NamedTuple):
+    served: ServedVersion
+    images: np.ndarray  # uint8 [n, S, S, 3]
+    future: Future[np.ndarray]
+
+
+class Batcher:
+    """One worker thread that coalesces submitted blocks into forward passes."""
+
+    def __init__(self, max_batch: int, max_delay_ms: float, metrics: Metrics) -> None:
+        self.max_batch = max_batch
+        self.max_delay = max_delay_ms / 1000.0
+        self.metrics = metrics
+        self._queue: queue.Queue[Block | None] = queue.Queue()
+        self._carry: Block | None = None
+        self._thread = threading.Thread(target=self._run, name="dpn-batcher", daemon=True)
+        self.passes = 0  # forward passes run (tests compare it with the number of requests)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=30)
+
+    def submit(self, served: ServedVersion, images: np.ndarray) -> Future[np.ndarray]:
+        """Queue `images` for `served`; the future resolves to their float32 embeddings [n, D]."""
+        future: Future[np.ndarray] = Future()
+        if not self._thread.is_alive():
+            future.set_exception(RuntimeError("the batcher is not running"))
+            return future
+        self._queue.put(Block(served, images, future))
+        return future
+
+    def _gather(self) -> list[Block] | None:
+        first = self._carry if self._carry is not None else self._queue.get()
+        self._carry = None
+        if first is None:
+            return None
+        blocks, total = [first], len(first.images)
+        deadline = time.monotonic() + self.max_delay
+        while total < self.max_batch:
+            timeout = deadline - time.monotonic()
+            try:
+                block = self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if block is None:
+                self._queue.put(None)  # finish this batch, then stop
+                break
+            if total + len(block.images) > self.max_batch:
+                self._carry = block  # it starts the next batch
+                break
+            blocks.append(block)
+            total += len(block.images)
+        return blocks
+
+    def _run(self) -> None:
+        while (blocks := self._gather()) is not None:
+            groups: dict[int, list[Block]] = {}
+            for block in blocks:
+                groups.setdefault(id(block.served), []).append(block)
+            for group in groups.values():
+                self._forward(group)
+
+    def _forward(self, group: list[Block]) -> None:
+        served = group[0].served
+        live = [b for b in group if b.future.set_running_or_notify_cancel()]
+        if not live:
+            return
+        start = time.perf_counter()
+        try:
+            images = live[0].images if len(live) == 1 else np.concatenate([b.images for b in live])
+            embeddings = served.forward(images)
+        except Exception as exc:  # handed to every caller of the pass; the worker goes on
+            log.exception("forward pass of %s version %d failed", served.name, served.version)
+            for block in live:
+                block.future.set_exception(exc)
+            return
+        self.passes += 1
+        label = served.name
+        self.metrics.forward_latency.labels(label).observe(time.perf_counter() - start)
+        self.metrics.batch_images.labels(label).observe(len(images))
+        self.metrics.batch_requests.labels(label).observe(len(live))
+        offset = 0
+        for block in live:
+            n = len(block.images)
+            block.future.set_result(embeddings[offset : offset + n])
+            offset += n

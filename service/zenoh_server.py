@@ -1,0 +1,186 @@
+"""The Zenoh front end: queryables <ns>/embed, <ns>/reward, <ns>/models and a liveliness token.
+
+Payloads follow docs/wire.md (DPN tensor frames, JSON attachments). Zenoh calls the queryable
+callbacks on its own threads, which must not block; each query is handed to a small pool whose
+threads wait on the shared batcher, so concurrent Zenoh and HTTP requests share forward passes.
+Every failure is answered with `reply_err` carrying {"status", "detail"} JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from metric.wire import (
+    FRAME_MEDIA_TYPE,
+    JSON_MEDIA_TYPE,
+    WireError,
+    decode_attachment,
+    decode_frames,
+    encode_attachment,
+    encode_frames,
+)
+from metric.zenoh_config import zenoh_config
+from service.errors import ServiceError
+from service.inference import Inference
+from service.metrics import Metrics
+from service.registry import Registry
+from service.settings import Settings
+
+log = logging.getLogger("dpn.service")
+
+REPLY_TIMEOUT_S = 30.0
+
+
+def _pin(meta: dict[str, Any]) -> tuple[str | None, int | None]:
+    model, version = meta.get("model"), meta.get("version")
+    if model is not None and not isinstance(model, str):
+        raise ServiceError(400, "attachment field 'model' must be a string")
+    if version is not None and (isinstance(version, bool) or not isinstance(version, int) or version < 1):
+        raise ServiceError(400, "attachment field 'version' must be an integer >= 1")
+    return model, version
+
+
+class ZenohServer:
+    """One Zenoh session serving the registry's models."""
+
+    def __init__(
+        self, settings: Settings, registry: Registry, inference: Inference, metrics: Metrics
+    ) -> None:
+        self.settings = settings
+        self.registry = registry
+        self.inference = inference
+        self.metrics = metrics
+        self.ns = settings.namespace
+        self.session: zenoh.Session | None = None
+        self._pool = ThreadPoolExecutor(settings.zenoh_workers, thread_name_prefix="dpn-zenoh")
+        self._declared: list[Any] = []
+
+    def start(self) -> None:
+        config = zenoh_config(
+            self.settings.zenoh_mode,
+            self.settings.zenoh_listen,
+            self.settings.zenoh_connect,
+            self.settings.zenoh_scouting,
+            self.settings.zenoh_config,
+        )
+        self.session = session = zenoh.open(config)
+        handlers: dict[str, Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]]] = {
+            "embed": self._embed,
+            "reward": self._reward,
+            "models": self._models,
+        }
+        for name, handler in handlers.items():
+            key = f"{self.ns}/{name}"
+            self._declared.append(session.declare_queryable(key, self._dispatcher(key, name, handler)))
+        self.liveliness_key = f"{self.ns}/service/{session.zid()}"
+        self._declared.append(session.liveliness().declare_token(self.liveliness_key))
+        log.info("zenoh: serving %s/{embed,reward,models} as %s", self.ns, session.zid())
+
+    def stop(self) -> None:
+        for entity in reversed(self._declared):
+            entity.undeclare()
+        self._declared.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def _dispatcher(
+        self, key: str, name: str, handler: Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]]
+    ) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            self._pool.submit(self._answer, key, name, handler, query)
+
+        return on_query
+
+    def _answer(
+        self,
+        key: str,
+        name: str,
+        handler: Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]],
+        query: zenoh.Query,
+    ) -> None:
+        start = time.perf_counter()
+        status = 200
+        try:
+            payload, encoding, meta = handler(query)
+            attachment = encode_attachment(meta) if meta is not None else None
+            query.reply(key, payload, encoding=zenoh.Encoding(encoding), attachment=attachment)
+        except (ServiceError, WireError) as exc:
+            status = exc.status if isinstance(exc, ServiceError) else 400
+            detail = exc.detail if isinstance(exc, ServiceError) else str(exc)
+            self._reply_err(query, status, detail)
+        except Exception as exc:  # a reply must always come back, or the querier waits for its timeout
+            status = 500
+            log.exception("zenoh %s failed", key)
+            self._reply_err(query, 500, f"internal error: {type(exc).__name__}: {exc}")
+        finally:
+            query.drop()
+            self.metrics.requests.labels("zenoh", name, str(status)).inc()
+            self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - start)
+
+    @staticmethod
+    def _reply_err(query: zenoh.Query, status: int, detail: str) -> None:
+        body = json.dumps({"status": status, "detail": detail}).encode()
+        try:
+            query.reply_err(body, encoding=zenoh.Encoding(JSON_MEDIA_TYPE))
+        except zenoh.ZError:
+            log.warning("zenoh: could not send reply_err (%s)", detail)
+
+    @staticmethod
+    def _request(query: zenoh.Query) -> tuple[list[np.ndarray], dict[str, Any]]:
+        if query.payload is None:
+            raise ServiceError(400, "the query has no payload: send DPN tensor frames (docs/wire.md)")
+        frames = decode_frames(query.payload.to_bytes())
+        meta = decode_attachment(query.attachment.to_bytes() if query.attachment is not None else None)
+        return frames, meta
+
+    def _embed(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        frames, meta = self._request(query)
+        if len(frames) != 1:
+            raise ServiceError(400, f"embed takes one frame (uint8 [N, H, W, 3]), got {len(frames)}")
+        model, version = _pin(meta)
+        job = self.inference.start_embed(frames[0], model, version)
+        embeddings = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
+        served = job.served
+        return encode_frames(embeddings), FRAME_MEDIA_TYPE, {"model": served.name, "version": served.version}
+
+    def _reward(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        frames, meta = self._request(query)
+        if len(frames) not in (1, 2):
+            raise ServiceError(
+                400, f"reward takes one or two frames (images, then a goal image), got {len(frames)}"
+            )
+        model, version = _pin(meta)
+        goal_id = meta.get("goal_id")
+        if goal_id is not None and not isinstance(goal_id, str):
+            raise ServiceError(400, "attachment field 'goal_id' must be a string")
+        goal_image = frames[1] if len(frames) == 2 else None
+        job = self.inference.start_reward(frames[0], model, version, goal_id=goal_id, goal_image=goal_image)
+        rewards, distances = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
+        served = job.served
+        return (
+            encode_frames(rewards, distances),
+            FRAME_MEDIA_TYPE,
+            {"model": served.name, "version": served.version},
+        )
+
+    def _models(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        name = query.parameters.get("name")
+        if name:
+            body: dict[str, Any] = self.registry.describe(name)
+        else:
+            names = [n for n in self.registry.names() if self.registry.state(n)]
+            body = {
+                "default": self.registry.default_name(),
+                "models": [self.registry.describe(n) for n in names],
+            }
+        return json.dumps(body).encode(), JSON_MEDIA_TYPE, None

@@ -1,0 +1,142 @@
+"""Helpers that run the real service: uvicorn on a free loopback port, real Zenoh peers on tcp/127.0.0.1.
+
+Models are small untrained encoders written with `metric.checkpoint.save_version` (distinct seeds, so
+each version computes different embeddings and a reply's version label can be checked by its values).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import httpx
+import numpy as np
+import torch
+import uvicorn
+
+from metric.checkpoint import load_version, save_version, version_path
+from metric.encoder import EncoderConfig, build_encoder
+from metric.wire import encode_png
+from service.app import create_app
+from service.settings import Settings
+
+SIZE = 32
+MODEL = "reacher"
+TOKEN = "test-admin-token"
+CONFIG = EncoderConfig(image_size=SIZE, channels=(8, 8, 8, 8))
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def add_version(repo: Path, name: str = MODEL, seed: int = 0, **fields: Any) -> int:
+    torch.manual_seed(seed)
+    return save_version(repo, name, build_encoder(CONFIG), CONFIG, method="dpn", **fields).version
+
+
+def make_repo(root: Path, versions: int = 2) -> Path:
+    repo = root / "models"
+    for seed in range(versions):
+        add_version(repo, seed=seed)
+    return repo
+
+
+def images(n: int, seed: int = 0, size: int = SIZE) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+def pngs(batch: np.ndarray) -> list[str]:
+    return [encode_png(image) for image in batch]
+
+
+def direct_embeddings(repo: Path, version: int, batch: np.ndarray, name: str = MODEL) -> np.ndarray:
+    """The reference: a forward pass of the version loaded straight from the repository."""
+    encoder = load_version(version_path(repo, name, version)).encoder
+    with torch.inference_mode():
+        return encoder(torch.from_numpy(batch.copy())).numpy()
+
+
+class Server(NamedTuple):
+    url: str
+    settings: Settings
+    app: Any
+
+    def client(self, **kwargs: Any) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30, **kwargs)
+
+    def admin(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {TOKEN}"}
+
+
+def settings_for(repo: Path, **overrides: Any) -> Settings:
+    values: dict[str, Any] = {
+        "repo": repo,
+        "port": free_port(),
+        "goals_db": repo.parent / "goals.sqlite",
+        "admin_token": TOKEN,
+        "max_batch": 16,
+        "max_delay_ms": 5.0,
+        "max_body_bytes": 256 << 10,
+        "poll_interval_s": 0.0,
+        "zenoh": False,
+        "zenoh_scouting": False,
+        "torch_threads": 1,
+        "log_level": "warning",
+    }
+    values.update(overrides)
+    return Settings(**values)
+
+
+@contextmanager
+def running(settings: Settings, wait_ready: bool = True) -> Iterator[Server]:
+    """Run the app under uvicorn in a thread until the block ends."""
+    app = create_app(settings)
+    server = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning", lifespan="on")
+    )
+    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{settings.port}"
+    handle = Server(url, settings, app)
+    try:
+        deadline = time.monotonic() + 30
+        while not server.started:
+            assert thread.is_alive(), "uvicorn stopped while starting"
+            assert time.monotonic() < deadline, "uvicorn did not start"
+            time.sleep(0.01)
+        if wait_ready:
+            wait_until(lambda: httpx.get(f"{url}/readyz").status_code == 200, "the service to be ready")
+        yield handle
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def wait_until(condition: Any, what: str, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+def zenoh_peer(connect: str) -> Any:
+    """A client-side Zenoh session: peer mode, scouting off, connected to `connect` only."""
+    import zenoh
+
+    from metric.zenoh_config import zenoh_config
+
+    return zenoh.open(zenoh_config("peer", connect=[connect], multicast_scouting=False))
+
+
+def json_err(payload: bytes) -> dict[str, Any]:
+    value: dict[str, Any] = json.loads(payload)
+    return value

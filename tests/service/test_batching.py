@@ -1,0 +1,105 @@
+"""Dynamic batching: concurrent callers share forward passes and each gets exactly its own rows."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from service_helpers import MODEL, Server, direct_embeddings, images, pngs, running, settings_for
+
+from metric.checkpoint import load_version, version_path
+from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy
+from service.batcher import Batcher
+from service.metrics import Metrics
+from service.registry import ServedVersion
+
+
+@pytest.fixture(scope="module")
+def slow_server(repo: Path) -> Iterator[Server]:
+    # A long max_delay makes coalescing certain on a loaded 2-core machine.
+    with running(settings_for(repo, max_delay_ms=80.0)) as handle:
+        yield handle
+
+
+def test_concurrent_http_callers_get_their_own_rows(slow_server: Server) -> None:
+    callers = 8
+    batches = [images(1 + i % 3, seed=100 + i) for i in range(callers)]
+    results: dict[int, np.ndarray] = {}
+    errors: list[str] = []
+    barrier = threading.Barrier(callers)
+    passes_before = slow_server.app.state.batcher.passes
+
+    def call(i: int) -> None:
+        with slow_server.client() as client:
+            barrier.wait()
+            if i % 2:
+                r = client.post("/v1/embed", json={"images": pngs(batches[i])})
+                ok = r.status_code == 200
+                if ok:
+                    results[i] = np.array(r.json()["embeddings"], dtype=np.float32)
+            else:
+                headers = {"Content-Type": NPY_MEDIA_TYPE, "Accept": NPY_MEDIA_TYPE}
+                r = client.post("/v1/embed", content=encode_npy(batches[i]), headers=headers)
+                ok = r.status_code == 200
+                if ok:
+                    results[i] = decode_npy(r.content)
+            if not ok:
+                errors.append(r.text)
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(callers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    passes = slow_server.app.state.batcher.passes - passes_before
+    assert passes < callers, (
+        f"{callers} concurrent requests took {passes} forward passes: nothing was coalesced"
+    )
+    everything = direct_embeddings(slow_server.settings.repo, 2, np.concatenate(batches))
+    offset = 0
+    for i, batch in enumerate(batches):
+        np.testing.assert_allclose(results[i], everything[offset : offset + len(batch)], atol=1e-5)
+        offset += len(batch)
+
+
+def served(repo: Path, version: int) -> ServedVersion:
+    loaded = load_version(version_path(repo, MODEL, version))
+    return ServedVersion(MODEL, version, loaded.encoder, loaded.manifest, torch.device("cpu"))
+
+
+def test_batcher_splits_rows_carries_overflow_and_keeps_versions_apart(repo: Path) -> None:
+    v1, v2 = served(repo, 1), served(repo, 2)
+    batcher = Batcher(max_batch=5, max_delay_ms=100.0, metrics=Metrics())
+    blocks = [
+        (v1, images(2, seed=1)),
+        (v2, images(2, seed=2)),
+        (v1, images(3, seed=3)),
+        (v2, images(1, seed=4)),
+    ]
+    batcher.start()
+    try:
+        barrier = threading.Barrier(len(blocks))
+        futures_by_index: dict[int, object] = {}
+
+        def submit(i: int) -> None:
+            barrier.wait()
+            futures_by_index[i] = batcher.submit(*blocks[i])
+
+        threads = [threading.Thread(target=submit, args=(i,)) for i in range(len(blocks))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for i, (version, batch) in enumerate(blocks):
+            got = futures_by_index[i].result(timeout=30)  # type: ignore[attr-defined]
+            want = direct_embeddings(repo, version.version, batch)
+            np.testing.assert_allclose(got, want, atol=1e-5)
+        # 8 images never fit one pass of 5, and two versions never share one.
+        assert batcher.passes >= 2
+    finally:
+        batcher.stop()

@@ -1,0 +1,64 @@
+"""Goals live in SQLite: they survive a restart, and each version embeds them once."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from service_helpers import TOKEN, images, make_repo, pngs, running, settings_for
+
+from metric.wire import decode_png, encode_png
+from service.goals import GoalStore
+
+
+def test_goals_survive_a_restart(tmp_path: Path) -> None:
+    repo = make_repo(tmp_path, versions=1)
+    goal = images(1, seed=50)[0]
+    settings = settings_for(repo)
+    with running(settings) as server, server.client() as client:
+        assert client.put("/v1/goals/kept", json={"image": encode_png(goal)}).status_code == 200
+        assert client.put("/v1/goals/dropped", json={"image": encode_png(goal)}).status_code == 200
+        assert client.delete("/v1/goals/dropped").status_code == 200
+        before = client.post("/v1/reward", json={"images": pngs(images(2)), "goal_id": "kept"}).json()
+    with running(settings_for(repo, goals_db=settings.goals_db)) as server, server.client() as client:
+        assert [g["goal_id"] for g in client.get("/v1/goals").json()["goals"]] == ["kept"]
+        np.testing.assert_array_equal(decode_png(client.get("/v1/goals/kept").json()["image"]), goal)
+        service = server.app.state.service
+        # Embedded while the version loaded, before it became active: the first reward is a cache hit.
+        active = service.registry.state("reacher").active
+        assert active.goal_embedding(service.goals.get("kept")) is not None
+        after = client.post("/v1/reward", json={"images": pngs(images(2)), "goal_id": "kept"}).json()
+        np.testing.assert_allclose(after["rewards"], before["rewards"], rtol=1e-5)
+
+
+def test_goal_writes_can_require_the_admin_token(tmp_path: Path) -> None:
+    repo = make_repo(tmp_path, versions=1)
+    with running(settings_for(repo, admin_goal_writes=True)) as server, server.client() as client:
+        body = {"image": encode_png(images(1)[0])}
+        assert client.put("/v1/goals/g", json=body).status_code == 401
+        assert (
+            client.put("/v1/goals/g", json=body, headers={"Authorization": f"Bearer {TOKEN}"}).status_code
+            == 200
+        )
+        assert client.delete("/v1/goals/g").status_code == 401
+        assert client.get("/v1/goals/g").status_code == 200  # reads stay open
+
+
+def test_store_revisions_grow_across_reopen(tmp_path: Path) -> None:
+    store = GoalStore(tmp_path / "g.sqlite")
+    first = store.put("a", images(1)[0])
+    store.close()
+    store = GoalStore(tmp_path / "g.sqlite")
+    second = store.put("a", images(1, seed=1)[0])
+    assert second.revision > first.revision
+    assert len(store) == 1
+    store.close()
+
+
+def test_without_a_configured_token_admin_calls_are_refused(tmp_path: Path) -> None:
+    repo = make_repo(tmp_path, versions=1)
+    with running(settings_for(repo, admin_token=None)) as server, server.client() as client:
+        r = client.post(
+            "/v1/models/reacher/activate", json={"version": 1}, headers={"Authorization": "Bearer x"}
+        )
+        assert r.status_code == 401 and "DPN_ADMIN_TOKEN" in r.json()["detail"]
