@@ -1,0 +1,304 @@
+"""`dpn rl`: SB3 SAC on an env's state observation, rewarded by the reward service (or the env: oracle).
+
+The policy sees the env's own observation (joint angles and speeds); only the reward comes from the
+metric, computed on rendered frames against the task's goal image. Progress is judged by the env's
+*true* `goal_distance`, never by the learned reward: every finished training episode goes to
+`train.csv`, periodic deterministic evaluation episodes (local envs, no service calls) to `eval.csv`
+and TensorBoard, and the final evaluation to `result.json`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecEnv
+
+from clients.envs import make_vec_env, model_image_size, register_goal
+from clients.http_client import RetryPolicy, RewardClient
+from clients.relabel import ReplayRelabeler
+from clients.sim_worker import Config as WorkerConfig
+from clients.worker_vec_env import WorkerVecEnv, local_workers, zenoh_workers
+from clients.wrappers import EnvRewardVecEnv, ServiceRewardVecEnv
+
+log = logging.getLogger("clients.sac")
+
+
+@dataclass
+class Config:
+    """Train SB3 SAC with rewards from the DPN reward service and log the true goal distance."""
+
+    env: str = "reacher"
+    """Environment: reacher."""
+    task: int = 0
+    """Fixed task (target) index; its goal image is registered on the service."""
+    reward: str = "http://127.0.0.1:8000"
+    """Reward source: the service's URL, 'zenoh' (its queryables, see --zenoh-connect), or 'env' (oracle)."""
+    model: str | None = None
+    """Model name on the service (default: the service's default model)."""
+    version: int | None = None
+    """Pin this version (default: pin the version active at start)."""
+    follow_active: bool = False
+    """Follow the active version instead; on a change, relabel the replay buffer (in-learner envs only)."""
+    steps: int = 20_000
+    """Env steps to train for (summed over envs)."""
+    n_envs: int = 1
+    """Envs per VecEnv (per worker with --workers local|zenoh)."""
+    workers: Literal["none", "local", "zenoh"] = "none"
+    """Where envs run: in the learner, in local subprocess workers, or in `dpn sim-worker`s over Zenoh."""
+    n_workers: int = 1
+    """Local subprocess workers (with --workers local)."""
+    worker_keys: list[str] = field(default_factory=lambda: ["dpn/sim/0"])
+    """Zenoh keys of running `dpn sim-worker`s (with --workers zenoh)."""
+    zenoh_connect: list[str] = field(default_factory=list)
+    """Zenoh endpoints (reward service and/or sim workers)."""
+    namespace: str = "dpn"
+    """The reward service's Zenoh namespace."""
+    seed: int = 0
+    """Seed of SAC and the envs."""
+    learning_starts: int = 100
+    """Random steps before SAC's first update (SB3's default)."""
+    buffer_size: int = 1_000_000
+    """Replay buffer transitions (SB3's default; with --follow-active each also keeps a frame)."""
+    eval_every: int = 1_000
+    """Env steps between evaluations (and at the end)."""
+    eval_episodes: int = 4
+    """Deterministic evaluation episodes per evaluation."""
+    retry_s: float = 120.0
+    """How long a reward request keeps retrying while the service is down (e.g. a restart)."""
+    torch_threads: int = 1
+    """torch threads of the learner."""
+    out: Path = Path("runs/rl")
+    """Output folder: train.csv, eval.csv, result.json, rl.log, tb/ (TensorBoard)."""
+
+
+class Evaluation(BaseCallback):
+    """Every `every` steps: deterministic episodes on local envs; logs their final true goal distance."""
+
+    def __init__(self, config: Config, writer: Any, versions: Any) -> None:
+        super().__init__()
+        self.every, self.writer, self.versions = config.eval_every, writer, versions
+        self.envs = make_vec_env(config.env, config.task, 64, config.eval_episodes, render=False)
+        self.seed = config.seed + 10_000
+        self.next_at = self.every
+        self.results: list[dict[str, float]] = []
+
+    def evaluate(self) -> dict[str, float]:
+        self.envs.seed(self.seed)
+        obs = self.envs.reset()
+        final = np.full(self.envs.num_envs, np.nan)
+        while np.isnan(final).any():
+            actions, _ = self.model.predict(obs, deterministic=True)  # type: ignore[arg-type]
+            obs, _, dones, infos = self.envs.step(actions)
+            for i in np.flatnonzero(dones):
+                if np.isnan(final[i]):
+                    final[i] = infos[i]["goal_distance"]
+        row = {
+            "timesteps": float(self.num_timesteps),
+            "final_goal_distance": float(final.mean()),
+            "final_goal_distance_std": float(final.std()),
+            "model_version": float(self.versions() or 0),
+        }
+        self.results.append(row)
+        self.writer.writerow(row)
+        self.logger.record("eval/final_goal_distance", row["final_goal_distance"])
+        log.info(
+            "eval at %d steps: final goal distance %.4f m", self.num_timesteps, row["final_goal_distance"]
+        )
+        return row
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.next_at:
+            self.next_at += self.every
+            self.evaluate()
+        return True
+
+
+class EpisodeLog(BaseCallback):
+    """Every finished training episode: its final true goal distance, return and model version."""
+
+    def __init__(self, writer: Any) -> None:
+        super().__init__()
+        self.writer = writer
+        self.returns: np.ndarray | None = None
+        self.episodes = 0
+
+    def _on_step(self) -> bool:
+        rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
+        if self.returns is None:
+            self.returns = np.zeros(len(rewards))
+        self.returns += rewards
+        for i in np.flatnonzero(dones):
+            info = infos[i]
+            self.writer.writerow(
+                {
+                    "timesteps": self.num_timesteps,
+                    "env": int(i),
+                    "final_goal_distance": info["goal_distance"],
+                    "return": float(self.returns[i]),
+                    "env_return_last": info.get("env_reward", float("nan")),
+                    "model_version": info.get("model_version", 0),
+                }
+            )
+            self.logger.record("train/final_goal_distance", info["goal_distance"])
+            self.returns[i] = 0.0
+            self.episodes += 1
+        return True
+
+
+def reward_client(config: Config, session: Any = None) -> Any:
+    retry = RetryPolicy(deadline_s=config.retry_s, max_backoff_s=2.0)
+    if config.reward == "zenoh":
+        from clients.zenoh_client import ZenohRewardClient
+
+        return ZenohRewardClient(
+            config.zenoh_connect, config.namespace, config.model, retry=retry, session=session
+        )
+    if not config.reward.startswith(("http://", "https://")):
+        raise ValueError(f"--reward must be an http(s) URL, 'zenoh' or 'env', got {config.reward!r}")
+    return RewardClient(config.reward, config.model, retry=retry)
+
+
+def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, ServiceRewardVecEnv | None]:
+    """The training VecEnv, and the reward wrapper when it lives in the learner."""
+    oracle = config.reward == "env"
+    pinned = None if (oracle or config.follow_active) else (config.version or client.active_version())
+    if config.workers != "none":
+        if config.follow_active:
+            raise ValueError("--follow-active relabels from frames kept in the learner: use --workers none")
+        worker = WorkerConfig(
+            env=config.env,
+            task=config.task,
+            n_envs=config.n_envs,
+            reward=config.reward,
+            model=config.model,
+            version=pinned,
+            namespace=config.namespace,
+            zenoh_connect=config.zenoh_connect,
+            retry_s=config.retry_s,
+        )
+        links = (
+            local_workers(worker, config.n_workers)
+            if config.workers == "local"
+            else zenoh_workers(session, config.worker_keys)
+        )
+        venv = WorkerVecEnv(links)
+        venv.pin(pinned)
+        return venv, None
+    if oracle:
+        return EnvRewardVecEnv(make_vec_env(config.env, config.task, 64, config.n_envs, render=False)), None
+    size = model_image_size(client, config.model, pinned)
+    goal_id = register_goal(client, config.env, config.task, size)
+    wrapper = ServiceRewardVecEnv(
+        make_vec_env(config.env, config.task, size, config.n_envs),
+        client,
+        goal_id,
+        version=pinned,
+        follow_active=config.follow_active,
+    )
+    return wrapper, wrapper
+
+
+def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
+    """Run SAC per `config`; returns (and writes to out/result.json) the final evaluation."""
+    import torch
+
+    torch.set_num_threads(config.torch_threads)
+    config.out.mkdir(parents=True, exist_ok=True)
+    session = None
+    if config.zenoh_connect or config.workers == "zenoh" or config.reward == "zenoh":
+        import zenoh
+
+        from metric.zenoh_config import zenoh_config
+
+        session = zenoh.open(zenoh_config("peer", connect=config.zenoh_connect, multicast_scouting=False))
+    client = None if config.reward == "env" else reward_client(config, session)
+    venv, wrapper = build_env(config, client, session)
+    started = time.monotonic()
+    with (
+        open(config.out / "train.csv", "w", newline="") as train_file,
+        open(config.out / "eval.csv", "w", newline="") as eval_file,
+    ):
+        train_writer = csv.DictWriter(
+            train_file,
+            ["timesteps", "env", "final_goal_distance", "return", "env_return_last", "model_version"],
+        )
+        eval_writer = csv.DictWriter(
+            eval_file, ["timesteps", "final_goal_distance", "final_goal_distance_std", "model_version"]
+        )
+        train_writer.writeheader()
+        eval_writer.writeheader()
+
+        def version() -> int | None:
+            if wrapper is not None:
+                return wrapper.versions.current
+            log_ = getattr(venv, "version_log", None)
+            return log_[-1] if log_ else None
+
+        evaluation = Evaluation(config, eval_writer, version)
+        relabeler = ReplayRelabeler(wrapper) if (wrapper is not None and config.follow_active) else None
+        extra = [relabeler] if relabeler is not None else []
+        model = SAC(
+            "MlpPolicy",
+            venv,
+            seed=config.seed,
+            learning_starts=config.learning_starts,
+            buffer_size=config.buffer_size,
+            tensorboard_log=str(config.out / "tb"),
+            verbose=0,
+        )
+        log.info(
+            "SAC on %s task %d, rewards from %s, %d env steps",
+            config.env,
+            config.task,
+            config.reward,
+            config.steps,
+        )
+        model.learn(
+            config.steps, callback=CallbackList([EpisodeLog(train_writer), evaluation, *extra, *callbacks])
+        )
+        final = evaluation.evaluate()
+    venv.close()
+    evaluation.envs.close()
+    result = {
+        "final_goal_distance": final["final_goal_distance"],
+        "final_goal_distance_std": final["final_goal_distance_std"],
+        "steps": int(model.num_timesteps),
+        "seconds": round(time.monotonic() - started, 1),
+        "model_version": version(),
+        "relabels": [r._asdict() for r in relabeler.relabels] if relabeler else [],
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()},
+    }
+    (config.out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    if client is not None:
+        client.close()
+    if session is not None:
+        session.close()
+    return result
+
+
+def main(argv: list[str]) -> int:
+    import tyro
+
+    config = tyro.cli(Config, args=argv, prog="dpn rl")
+    config.out.mkdir(parents=True, exist_ok=True)
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        handlers=[logging.StreamHandler(), logging.FileHandler(config.out / "rl.log")],
+    )
+    result = train(config)
+    print(
+        f"final true goal distance: {result['final_goal_distance']:.4f} m after {result['steps']} steps "
+        f"(reward model version {result['model_version']}); {config.out / 'result.json'}"
+    )
+    return 0
