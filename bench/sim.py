@@ -1,11 +1,12 @@
-"""Benchmark of one dpn/Reacher-v0 process: rendered frames/s and physics steps/s.
+"""Benchmark of the dpn envs (reacher, pusher, rope) in one process: rendered frames/s and steps/s.
 
-    python bench/sim.py [--sizes 64 100] [--seconds 1.0] [--json PATH] [--no-pin]
+    python bench/sim.py [--envs reacher pusher rope] [--sizes 64 100] [--seconds 1.0] [--json PATH] [--no-pin]
 
-Rows: render only (same state, one frame each), step only (one env step = 10 physics substeps),
-step+render (what an image-based RL loop pays) and a collection episode loop (step, render,
-state and positions, as `dpn collect` does). By default the process is pinned to one core, so
-the numbers are per core; MuJoCo is the only work here (no torch).
+Rows per env and size: render only (same state, one frame each), step only (one env step = the env's
+frame_skip physics substeps: reacher 10, pusher 20, rope 100; the physics column counts those),
+step+render (what an image-based RL loop pays) and a collection episode loop (step, render, state
+and positions, as `dpn collect` does, with the env's default episode length). By default the
+process is pinned to one core, so the numbers are per core; MuJoCo is the only work here (no torch).
 """
 
 from __future__ import annotations
@@ -18,16 +19,17 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 # Run as `python bench/sim.py`, this file's folder comes first on sys.path and would shadow the
 # `sim` package with this very module; drop it before importing the package.
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
+import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sim.collect import ENVS, collect_episode  # noqa: E402
-from sim.reacher import ReacherEnv  # noqa: E402
+from sim.collect import DEFAULTS, ENVS, collect_episode  # noqa: E402
 
 
 def _rate(fn: Callable[[], int], seconds: float) -> float:
@@ -42,9 +44,15 @@ def _rate(fn: Callable[[], int], seconds: float) -> float:
     return best
 
 
-def bench_size(size: int, seconds: float) -> list[dict[str, object]]:
-    env = ReacherEnv(image_size=size)
+def _make(name: str, size: int) -> Any:
+    env_id, kwargs = ENVS[name]
+    return gymnasium.make(env_id, disable_env_checker=True, **kwargs, image_size=size).unwrapped
+
+
+def bench_size(name: str, size: int, seconds: float) -> list[dict[str, object]]:
+    env = _make(name, size)
     env.reset(seed=0)
+    length = DEFAULTS[name].length
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(100, 2)).astype(np.float32)
 
@@ -66,10 +74,10 @@ def bench_size(size: int, seconds: float) -> list[dict[str, object]]:
 
     episode = iter(range(10**9))
 
-    def collect_loop() -> int:  # counts frames: T+1 per episode of T=10
-        for _ in range(10):
-            collect_episode(env, seed=0, index=next(episode), length=10)
-        return 110
+    def collect_loop() -> int:  # counts frames: T+1 per episode
+        for _ in range(4):
+            collect_episode(env, seed=0, index=next(episode), length=length)
+        return 4 * (length + 1)
 
     rows = [
         ("render only", render_only, "frames/s"),
@@ -78,9 +86,20 @@ def bench_size(size: int, seconds: float) -> list[dict[str, object]]:
         ("collect episode loop", collect_loop, "frames/s"),
     ]
     results: list[dict[str, object]] = []
-    for name, fn, unit in rows:
+    for case, fn, unit in rows:
         rate = _rate(fn, seconds)
-        results.append({"size": size, "case": name, "rate": rate, "unit": unit, "ms_per_item": 1e3 / rate})
+        physics = rate * env.frame_skip if unit == "steps/s" else None
+        results.append(
+            {
+                "env": name,
+                "size": size,
+                "case": case,
+                "rate": rate,
+                "unit": unit,
+                "ms_per_item": 1e3 / rate,
+                "physics_steps_per_s": physics,
+            }
+        )
     env.close()
     return results
 
@@ -89,7 +108,7 @@ def _gl_renderer() -> str:
     try:
         from OpenGL import GL
 
-        env = ReacherEnv(image_size=16)
+        env = _make("reacher", 16)
         env.render()  # makes a context current
         name = GL.glGetString(GL.GL_RENDERER)
         env.close()
@@ -100,6 +119,7 @@ def _gl_renderer() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench/sim.py", description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", choices=sorted(ENVS), default=list(ENVS), help="envs to measure")
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 100], help="image sizes to measure")
     parser.add_argument("--seconds", type=float, default=1.5, help="time per row (best of 3 thirds)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
@@ -111,19 +131,21 @@ def main(argv: list[str] | None = None) -> int:
         pinned = min(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {pinned})
     gl = _gl_renderer()
-    rows = [row for size in args.sizes for row in bench_size(size, args.seconds)]
+    rows = [row for name in args.envs for size in args.sizes for row in bench_size(name, size, args.seconds)]
 
+    print(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')}, GL renderer: {gl}, pinned core: {pinned}")
     print(
-        f"dpn/Reacher-v0, MUJOCO_GL={os.environ.get('MUJOCO_GL')}, GL renderer: {gl}, pinned core: {pinned}"
+        f"{'env':<8} {'size':>5}  {'case':<22} {'rate':>10}  {'unit':<9} {'ms each':>8} {'physics steps/s':>16}"
     )
-    print(f"{'size':>5}  {'case':<22} {'rate':>10}  {'unit':<9} {'ms each':>8}")
     for row in rows:
+        physics = "" if row["physics_steps_per_s"] is None else f"{row['physics_steps_per_s']:.0f}"
         print(
-            f"{row['size']:>5}  {row['case']:<22} {row['rate']:>10.0f}  {row['unit']:<9} {row['ms_per_item']:>8.3f}"
+            f"{row['env']:<8} {row['size']:>5}  {row['case']:<22} {row['rate']:>10.0f}  {row['unit']:<9} "
+            f"{row['ms_per_item']:>8.3f} {physics:>16}"
         )
     if args.json is not None:
         report = {
-            "env": ENVS["reacher"][0],
+            "envs": {name: ENVS[name][0] for name in args.envs},
             "mujoco_gl": os.environ.get("MUJOCO_GL"),
             "gl_renderer": gl,
             "pinned_core": pinned,

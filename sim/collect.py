@@ -1,12 +1,16 @@
 """`dpn collect`: random-interaction episodes into a dataset folder (see sim/dataset.py).
 
-Each episode puts the block at a random position (it stays there), resets the arm to a random pose
-and applies T uniformly random actions, keeping the T+1 frames around them. Episode i is generated
-from `SeedSequence([seed, i])` alone, so a dataset is the same whatever the number of workers.
+Each episode resets the env to a random layout (reacher: block and arm pose; pusher: pusher, target
+object, distractor and goal; rope: rope shape, goal shape and gripper) and applies T uniformly random
+actions, keeping the T+1 frames around them. Uniform actions are each env's random policy of the
+paper's appendix: random torques (reacher), random end-effector velocities (pusher), a random gripper
+position at each step (rope: the action is where the gripper goes). Episode i is generated from
+`SeedSequence([seed, i])` alone, so a dataset is the same whatever the number of workers.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import sys
 import time
@@ -14,7 +18,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium
 import numpy as np
@@ -25,9 +29,28 @@ import sim  # registers the envs
 from sim.dataset import MANIFEST, DatasetError, DatasetWriter, ShardInfo, write_shard
 
 # Name on the command line -> (gymnasium id, constructor kwargs that collection always passes).
-# task=None: a new random target every episode.
+# task=None: a new random layout every episode.
 ENVS: dict[str, tuple[str, dict[str, Any]]] = {
     "reacher": (sim.REACHER_ID, {"task": None}),
+    "pusher": (sim.PUSHER_ID, {"task": None}),
+    "rope": (sim.ROPE_ID, {"task": None}),
+}
+
+
+class EnvDefaults(NamedTuple):
+    """What an env's collection uses unless the command line says otherwise (the paper's appendix)."""
+
+    episodes: int
+    length: int
+    policy: str
+
+
+DEFAULTS: dict[str, EnvDefaults] = {
+    "reacher": EnvDefaults(30000, 10, "uniform random actions in the action space"),
+    "pusher": EnvDefaults(3000, 15, "uniform random pusher velocities in the action space"),
+    "rope": EnvDefaults(
+        20000, 10, "uniform random gripper positions: the gripper goes to a new random position each step"
+    ),
 }
 
 
@@ -36,19 +59,19 @@ class CollectConfig:
     """Collect random-interaction episodes into a dataset folder."""
 
     env: str = "reacher"
-    """environment to collect from (one of: reacher)"""
-    episodes: int = 30000
-    """number of episodes (the paper collects 30000 for reaching)"""
-    length: int = 10
-    """random actions per episode, T; each episode keeps T+1 frames"""
+    """environment to collect from (one of: reacher, pusher, rope)"""
+    episodes: int | None = None
+    """number of episodes; None: the paper's for the env (reacher 30000, pusher 3000, rope 20000)"""
+    length: int | None = None
+    """random actions per episode, T (T+1 frames); None: the env's (reacher 10, pusher 15, rope 10)"""
     size: int = 64
     """side of the square frames, in pixels (16..128)"""
     seed: int = 0
     """base seed; episode i depends only on (seed, i)"""
     workers: int = 1
     """worker processes, each rendering its own env"""
-    out: Path = Path("data/reacher")
-    """dataset folder to create"""
+    out: Path | None = None
+    """dataset folder to create; None: data/<env>"""
     overwrite: bool = False
     """replace `out` if it already holds a dataset"""
     shard_episodes: int = 250
@@ -108,7 +131,7 @@ def collect_episode(env: Any, seed: int, index: int, length: int) -> dict[str, n
         "actions": actions,
         "states": np.stack(states).astype(np.float32),
         "true_pos": np.stack(true_pos).astype(np.float32),
-        "target_pos": np.asarray(env.target, dtype=np.float32),
+        **{name: np.asarray(value, dtype=np.float32) for name, value in env.episode_extras().items()},
     }
 
 
@@ -123,9 +146,21 @@ def _collect_shard(job: _ShardJob, progress: Callable[[int], None] | None = None
     return write_shard(job.staging, job.index, arrays)
 
 
-def _validate(cfg: CollectConfig) -> None:
+def _resolve(cfg: CollectConfig) -> CollectConfig:
+    """`cfg` with the env's defaults filled in; an unknown --env is an error naming the choices."""
     if cfg.env not in ENVS:
         raise ValueError(f"--env must be one of {sorted(ENVS)}, got {cfg.env!r}")
+    defaults = DEFAULTS[cfg.env]
+    return dataclasses.replace(
+        cfg,
+        episodes=defaults.episodes if cfg.episodes is None else cfg.episodes,
+        length=defaults.length if cfg.length is None else cfg.length,
+        out=Path("data") / cfg.env if cfg.out is None else cfg.out,
+    )
+
+
+def _validate(cfg: CollectConfig) -> None:
+    assert cfg.episodes is not None and cfg.length is not None and cfg.out is not None  # _resolve
     for flag, value, low in (
         ("--episodes", cfg.episodes, 1),
         ("--length", cfg.length, 1),
@@ -145,7 +180,9 @@ def _validate(cfg: CollectConfig) -> None:
 
 def collect(cfg: CollectConfig) -> dict[str, Any]:
     """Write the dataset described by `cfg`; returns a summary (path, counts, bytes, seconds)."""
+    cfg = _resolve(cfg)
     _validate(cfg)
+    assert cfg.episodes is not None and cfg.length is not None and cfg.out is not None  # _resolve
     started = time.perf_counter()
     env_id, fixed_kwargs = ENVS[cfg.env]
     env_kwargs = {**fixed_kwargs, "image_size": cfg.size}
@@ -163,7 +200,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         "dt": float(probe.dt),
         "seed": cfg.seed,
         "shard_episodes": cfg.shard_episodes,
-        "policy": "uniform random actions in the action space",
+        "policy": DEFAULTS[cfg.env].policy,
         "seeding": "episode i: SeedSequence([seed, i]).spawn(2) -> (reset seed, action generator)",
     }
     probe.close()

@@ -15,19 +15,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import numpy.typing as npt
 from gymnasium import spaces
 
-Array = npt.NDArray[np.float32]
+from sim.mujoco_env import Array, Frame, MujocoEnv, check_task
 
 XML_PATH = Path(__file__).with_name("assets") / "reacher.xml"
 UPPER_ARM = 0.08  # shoulder -> elbow (m); must match the XML, checked at construction
 FOREARM = 0.12  # elbow -> fingertip centre (m)
 REACH = UPPER_ARM + FOREARM
-MIN_IMAGE_SIZE, MAX_IMAGE_SIZE = 16, 128
 MAX_JOINT_SPEED = 10.0  # rad/s, observation bound
 
 # Fixed evaluation targets (x, y) in metres: 12 angles, radii cycling 0.15/0.10/0.18 so that
@@ -55,12 +53,6 @@ NUM_TASKS = len(TASK_TARGETS)
 RANDOM_TARGET_RADII = (0.06, 0.18)
 
 
-def _check_int(name: str, value: object, low: int, high: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not low <= value <= high:
-        raise ValueError(f"{name} must be an int in [{low}, {high}], got {value!r}")
-    return int(value)
-
-
 def inverse_kinematics(target: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Joint angles (shoulder, elbow) that put the fingertip at `target` (elbow-positive branch).
 
@@ -73,7 +65,7 @@ def inverse_kinematics(target: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return np.array([(shoulder + np.pi) % (2 * np.pi) - np.pi, elbow])
 
 
-class ReacherEnv(gym.Env[Array, Array]):
+class ReacherEnv(MujocoEnv):
     """Planar reacher. Observation `[cos q0, cos q1, sin q0, sin q1, qd0, qd1]`, action: torques in [-1, 1].
 
     Args:
@@ -83,7 +75,6 @@ class ReacherEnv(gym.Env[Array, Array]):
         frame_skip: physics steps (0.01 s each) per env step.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012  (gym.Env declares it)
     TRUE_POS_NAMES: ClassVar[tuple[str, ...]] = ("fingertip",)
 
     def __init__(
@@ -93,41 +84,19 @@ class ReacherEnv(gym.Env[Array, Array]):
         render_mode: str | None = "rgb_array",
         frame_skip: int = 10,
     ) -> None:
-        if task is not None:
-            task = _check_int("task", task, 0, NUM_TASKS - 1)
-        self.image_size = _check_int("image_size", image_size, MIN_IMAGE_SIZE, MAX_IMAGE_SIZE)
-        self.frame_skip = _check_int("frame_skip", frame_skip, 1, 1000)
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.task = task
-        self.render_mode = render_mode
-
-        self.model = mujoco.MjModel.from_xml_path(str(XML_PATH))
-        # The offscreen buffer is exactly one frame: no larger buffer to clear every render.
-        self.model.vis.global_.offwidth = self.image_size
-        self.model.vis.global_.offheight = self.image_size
-        self.data = mujoco.MjData(self.model)
-        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.dt}  # 10 at the default frame skip
-        # A second MjData renders goal images, so goal_image() never touches the episode's state.
-        self._goal_data = mujoco.MjData(self.model)
+        self.task = check_task(task, NUM_TASKS)
+        super().__init__(mujoco.MjModel.from_xml_path(str(XML_PATH)), image_size, render_mode, frame_skip)
         self._fingertip_site = self.model.site("fingertip").id
-        self._camera = self.model.camera("top").id
         links = (self.model.body("forearm").pos[0], self.model.body("fingertip").pos[0])
         if not np.allclose(links, (UPPER_ARM, FOREARM)):
             raise RuntimeError(f"{XML_PATH} link lengths {links} differ from UPPER_ARM/FOREARM")
-        self._renderer: mujoco.Renderer | None = None
-        self._goal_cache: tuple[tuple[float, float], npt.NDArray[np.uint8]] | None = None
+        self._goal_cache: tuple[tuple[float, float], Frame] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.model.nu,), dtype=np.float32)
         # Damping caps joint speed at gear/damping = 4 rad/s under full torque; the bound leaves
         # margin for coupling transients, and observations are clipped to it so they always lie in it.
         high = np.array([1, 1, 1, 1, MAX_JOINT_SPEED, MAX_JOINT_SPEED], dtype=np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
-
-    @property
-    def dt(self) -> float:
-        """Seconds of simulated time per env step."""
-        return float(self.model.opt.timestep) * self.frame_skip
 
     @property
     def target(self) -> Array:
@@ -146,6 +115,10 @@ class ReacherEnv(gym.Env[Array, Array]):
         """Ground-truth points for evaluation, float32 [K, 2] in the order of TRUE_POS_NAMES."""
         return self.fingertip()[None]
 
+    def episode_extras(self) -> dict[str, Array]:
+        """Per-episode arrays that `dpn collect` stores besides the frames: the block's position."""
+        return {"target_pos": self.target}
+
     def goal_qpos(self) -> npt.NDArray[np.float64]:
         """Joint angles that put the fingertip on the current target."""
         return inverse_kinematics(self.data.mocap_pos[0])
@@ -159,8 +132,7 @@ class ReacherEnv(gym.Env[Array, Array]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Array, dict[str, Any]]:
-        super().reset(seed=seed)
-        mujoco.mj_resetData(self.model, self.data)
+        self._reset_rng(seed, options)
         if self.task is None:
             low, high = RANDOM_TARGET_RADII
             radius = np.sqrt(self.np_random.uniform(low**2, high**2))  # uniform over the annulus' area
@@ -182,34 +154,17 @@ class ReacherEnv(gym.Env[Array, Array]):
         info = self._info()
         return self._obs(), -info["goal_distance"], False, False, info
 
-    def render(self) -> npt.NDArray[np.uint8] | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
-            return None
-        return self._render(self.data)
-
-    def goal_image(self) -> npt.NDArray[np.uint8]:
+    def goal_image(self) -> Frame:
         """Frame of the current target with the fingertip on it and the arm at rest."""
         key = (float(self.data.mocap_pos[0, 0]), float(self.data.mocap_pos[0, 1]))
         if self._goal_cache is None or self._goal_cache[0] != key:
-            goal = self._goal_data
+            goal = self.goal_data
             mujoco.mj_resetData(self.model, goal)
             goal.mocap_pos[:] = self.data.mocap_pos
             goal.qpos[:] = self.goal_qpos()
             mujoco.mj_forward(self.model, goal)
-            self._goal_cache = (key, self._render(goal))
+            self._goal_cache = (key, self.render_data(goal))
         return self._goal_cache[1].copy()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def _render(self, data: mujoco.MjData) -> npt.NDArray[np.uint8]:
-        if self._renderer is None:  # lazily: envs used without images never create a GL context
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-        self._renderer.update_scene(data, camera=self._camera)
-        return self._renderer.render()
 
     def _obs(self) -> Array:
         q, qd = self.data.qpos, self.data.qvel

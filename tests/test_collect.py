@@ -185,7 +185,7 @@ def test_manifest_mismatch_is_named(copy: Path) -> None:
         (["--workers", "0"], "--workers"),
         (["--shard-episodes", "0"], "--shard-episodes"),
         (["--seed", "-1"], "--seed"),
-        (["--env", "pusher"], "reacher"),
+        (["--env", "cartpole"], "reacher"),
     ],
 )
 def test_bad_values_are_one_line_errors(

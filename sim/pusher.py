@@ -1,0 +1,227 @@
+"""`dpn/Pusher-v0`: a velocity-controlled pusher must push a red cylinder to a goal amid a distractor box.
+
+This is the paper's "Simulated Pushing" domain, seen from straight above. The pusher is a
+free-floating end effector (a sphere on two slide joints) rather than an arm: the action is its
+velocity, so the displacement between two frames is the action times a constant (recoverable from
+images, as DPN's planner needs), and no arm links cover the objects. See docs/envs.md.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
+
+from pathlib import Path
+from typing import Any, ClassVar, NamedTuple
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+from gymnasium import spaces
+
+from sim.mujoco_env import Array, Frame, MujocoEnv, check_task
+
+XML_PATH = Path(__file__).with_name("assets") / "pusher.xml"
+VIEW = 0.4  # metres across the image (the orthographic camera's fovy)
+PUSHER_RANGE = 0.17  # |x|, |y| limit of the pusher centre (slide joint ranges in the XML)
+OBJECT_RANGE = 0.165  # |x|, |y| limit of the object centres
+MAX_SPEED = 0.3  # m/s at |action| = 1: motor gear / joint damping, checked against the XML
+MAX_OBS_SPEED = 0.5  # m/s, observation bound (a margin above MAX_SPEED for contact transients)
+PARK = 0.15  # the pusher waits at one of the corners (+-PARK, +-PARK) in goal images
+
+
+class PusherTask(NamedTuple):
+    """One fixed task: start positions (x, y) in metres of everything, and the target's goal."""
+
+    pusher: tuple[float, float]
+    target: tuple[float, float]
+    distractor: tuple[float, float]
+    goal: tuple[float, float]
+
+
+# Each pushes the target 11 to 15 cm in a different direction, with the distractor beside the path.
+TASKS: tuple[PusherTask, ...] = (
+    PusherTask(pusher=(-0.13, 0.00), target=(-0.06, 0.00), distractor=(0.02, 0.09), goal=(0.07, -0.02)),
+    PusherTask(pusher=(0.02, 0.13), target=(0.00, 0.06), distractor=(-0.09, -0.01), goal=(0.03, -0.07)),
+    PusherTask(pusher=(0.13, -0.10), target=(0.07, -0.05), distractor=(0.09, 0.07), goal=(-0.04, 0.03)),
+    PusherTask(pusher=(-0.10, -0.13), target=(-0.05, -0.07), distractor=(-0.11, 0.04), goal=(0.07, -0.10)),
+)
+NUM_TASKS = len(TASKS)
+
+# Random episodes (task=None): the pusher starts near the centre and both objects start within a
+# few centimetres of it, so random velocities (a ~7 cm random walk over 15 steps) often push them.
+RANDOM_PUSHER_RANGE = 0.10
+RANDOM_OBJECT_GAP = ((0.045, 0.07), (0.05, 0.09))  # centre distance to the pusher: target, distractor
+RANDOM_OBJECT_RANGE = 0.14
+RANDOM_GOAL_RANGE = 0.12
+MIN_OBJECT_SEPARATION = 0.065  # centre to centre: the objects never start touching
+
+
+def _joint_addr(model: mujoco.MjModel, *names: str) -> npt.NDArray[np.intp]:
+    return np.array([model.joint(n).qposadr[0] for n in names], dtype=np.intp)
+
+
+class PusherEnv(MujocoEnv):
+    """Top-down pushing. Observation `[x, y, vx, vy]` of the pusher; action: its velocity in [-1, 1]².
+
+    Args:
+        task: index into `TASKS`, or None for random object, pusher and goal positions per reset.
+        image_size: side of the square rendered frames, in pixels.
+        render_mode: "rgb_array" (frames as uint8 HxWx3) or None.
+        frame_skip: physics steps (0.005 s each) per env step.
+    """
+
+    TRUE_POS_NAMES: ClassVar[tuple[str, ...]] = ("target", "distractor")
+
+    def __init__(
+        self,
+        task: int | None = None,
+        image_size: int = 64,
+        render_mode: str | None = "rgb_array",
+        frame_skip: int = 20,
+    ) -> None:
+        self.task = check_task(task, NUM_TASKS)
+        super().__init__(mujoco.MjModel.from_xml_path(str(XML_PATH)), image_size, render_mode, frame_skip)
+        m = self.model
+        self._pusher = _joint_addr(m, "pusher_x", "pusher_y")
+        self._target = _joint_addr(m, "target_x", "target_y")
+        self._distractor = _joint_addr(m, "distractor_x", "distractor_y", "distractor_rot")
+        self._pusher_dof = np.array([m.joint(n).dofadr[0] for n in ("pusher_x", "pusher_y")])
+        speed = m.actuator_gear[:, 0] / m.dof_damping[self._pusher_dof]
+        if not np.allclose(speed, MAX_SPEED):
+            raise RuntimeError(f"{XML_PATH}: pusher speed gear/damping {speed} differs from MAX_SPEED")
+        self._goal = np.zeros(2)
+        self._distractor_start = np.zeros(3)
+        self._goal_cache: tuple[tuple[float, ...], Frame] | None = None
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        high = np.array([PUSHER_RANGE, PUSHER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED], dtype=np.float32)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+
+    @property
+    def goal(self) -> Array:
+        """Where the target object must go, (x, y) in metres."""
+        return self._goal.astype(np.float32)
+
+    def pusher(self) -> Array:
+        """Pusher centre (x, y) in metres."""
+        return self.data.qpos[self._pusher].astype(np.float32)
+
+    def target_object(self) -> Array:
+        """Target object centre (x, y) in metres."""
+        return self.data.qpos[self._target].astype(np.float32)
+
+    def distractor(self) -> Array:
+        """Distractor centre (x, y) in metres."""
+        return self.data.qpos[self._distractor[:2]].astype(np.float32)
+
+    def state(self) -> Array:
+        """Full physical state: (qpos, qvel), float32 [16]; qpos is pusher x, y, then x, y, yaw of
+        the target and of the distractor."""
+        return np.concatenate([self.data.qpos, self.data.qvel]).astype(np.float32)
+
+    def true_positions(self) -> Array:
+        """float32 [2, 2]: the target object's and the distractor's centres (TRUE_POS_NAMES)."""
+        return np.stack([self.target_object(), self.distractor()])
+
+    def episode_extras(self) -> dict[str, Array]:
+        """Per-episode arrays that `dpn collect` stores besides the frames: the goal position."""
+        return {"goal_pos": self.goal}
+
+    def set_positions(
+        self,
+        pusher: npt.ArrayLike | None = None,
+        target: npt.ArrayLike | None = None,
+        distractor: npt.ArrayLike | None = None,
+    ) -> None:
+        """Move the pusher and/or objects (x, y) to given positions, at rest."""
+        for addr, xy in ((self._pusher, pusher), (self._target, target), (self._distractor[:2], distractor)):
+            if xy is not None:
+                self.data.qpos[addr] = np.asarray(xy, dtype=np.float64)[:2]
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Array, dict[str, Any]]:
+        self._reset_rng(seed, options)
+        if self.task is None:
+            pusher, target, distractor, yaw, goal = self._random_layout()
+        else:
+            task = TASKS[self.task]
+            pusher, target, distractor, goal = (np.array(v) for v in task)
+            yaw = 0.0
+        self.data.qpos[self._pusher] = pusher
+        self.data.qpos[self._target] = target
+        self.data.qpos[self._distractor] = (*distractor, yaw)
+        self._goal = np.asarray(goal, dtype=np.float64)
+        self._distractor_start = self.data.qpos[self._distractor].copy()
+        mujoco.mj_forward(self.model, self.data)
+        return self._obs(), self._info()
+
+    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
+        self.data.ctrl[:] = np.clip(action, -1.0, 1.0)
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        mujoco.mj_forward(self.model, self.data)  # positions-derived quantities describe this state
+        info = self._info()
+        return self._obs(), -info["goal_distance"], False, False, info
+
+    def goal_image(self) -> Frame:
+        """The target object at its goal, the distractor where it started, the pusher in a corner."""
+        key = (*self._goal, *self._distractor_start)
+        if self._goal_cache is None or self._goal_cache[0] != key:
+            goal = self.goal_data
+            mujoco.mj_resetData(self.model, goal)
+            goal.qpos[self._pusher] = self.park_position()
+            goal.qpos[self._target] = self._goal
+            goal.qpos[self._distractor] = self._distractor_start
+            mujoco.mj_forward(self.model, goal)
+            self._goal_cache = (key, self.render_data(goal))
+        return self._goal_cache[1].copy()
+
+    def park_position(self) -> Array:
+        """The corner where the pusher waits in the goal image: farthest from the goal and the distractor."""
+        corners = np.array([[sx * PARK, sy * PARK] for sx in (-1, 1) for sy in (-1, 1)])
+        clearance = np.minimum(
+            np.linalg.norm(corners - self._goal, axis=1),
+            np.linalg.norm(corners - self._distractor_start[:2], axis=1),
+        )
+        return corners[int(np.argmax(clearance))].astype(np.float32)
+
+    def _random_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+        rng = self.np_random
+        pusher = rng.uniform(-RANDOM_PUSHER_RANGE, RANDOM_PUSHER_RANGE, size=2)
+
+        def near_pusher(gap: tuple[float, float], avoid: np.ndarray | None) -> np.ndarray:
+            # Rejection sampling from self.np_random: deterministic under the reset seed.
+            for _ in range(1000):
+                angle, radius = rng.uniform(-np.pi, np.pi), rng.uniform(*gap)
+                xy = pusher + radius * np.array([np.cos(angle), np.sin(angle)])
+                inside = np.all(np.abs(xy) <= RANDOM_OBJECT_RANGE)
+                if inside and (avoid is None or np.linalg.norm(xy - avoid) >= MIN_OBJECT_SEPARATION):
+                    return xy
+            raise RuntimeError("no free object position near the pusher")  # geometrically impossible
+
+        target = near_pusher(RANDOM_OBJECT_GAP[0], None)
+        distractor = near_pusher(RANDOM_OBJECT_GAP[1], target)
+        yaw = float(rng.uniform(-np.pi / 4, np.pi / 4))
+        while True:  # a goal the distractor does not cover, so the goal image shows the target
+            goal = rng.uniform(-RANDOM_GOAL_RANGE, RANDOM_GOAL_RANGE, size=2)
+            if np.linalg.norm(goal - distractor) >= MIN_OBJECT_SEPARATION:
+                return pusher, target, distractor, yaw, goal
+
+    def _obs(self) -> Array:
+        xy = np.clip(self.data.qpos[self._pusher], -PUSHER_RANGE, PUSHER_RANGE)
+        v = np.clip(self.data.qvel[self._pusher_dof], -MAX_OBS_SPEED, MAX_OBS_SPEED)
+        return np.concatenate([xy, v]).astype(np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        target = self.data.qpos[self._target]
+        moved = self.data.qpos[self._distractor[:2]] - self._distractor_start[:2]
+        return {
+            "goal_distance": float(np.linalg.norm(target - self._goal)),
+            "distractor_displacement": float(np.linalg.norm(moved)),
+            "pusher": self.pusher(),
+            "target_object": self.target_object(),
+        }

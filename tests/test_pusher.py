@@ -1,0 +1,248 @@
+"""dpn/Pusher-v0: API conformance, determinism, visibility, pushing physics and the collect round trip."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+
+import sim
+from sim.collect import collect_episode, main
+from sim.dataset import Dataset
+from sim.pusher import (
+    MAX_SPEED,
+    MIN_OBJECT_SEPARATION,
+    NUM_TASKS,
+    PUSHER_RANGE,
+    RANDOM_OBJECT_GAP,
+    RANDOM_OBJECT_RANGE,
+    TASKS,
+    VIEW,
+    PusherEnv,
+)
+
+
+@pytest.fixture
+def env():
+    env = PusherEnv(image_size=64)
+    yield env
+    env.close()
+
+
+def _pixel(xy: np.ndarray, size: int) -> tuple[int, int]:
+    """(row, col) of a world point in the top-down image: image up is +y, right is +x."""
+    col = int((xy[0] + VIEW / 2) / VIEW * size)
+    row = int((VIEW / 2 - xy[1]) / VIEW * size)
+    return row, col
+
+
+def _patch(frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Mean colour of the 3x3 pixels around a world point."""
+    r, c = _pixel(xy, frame.shape[0])
+    return frame[r - 1 : r + 2, c - 1 : c + 2].reshape(-1, 3).astype(float).mean(axis=0)
+
+
+def test_registered_and_made():
+    env = gymnasium.make(sim.PUSHER_ID, image_size=32)
+    assert env.spec is not None and env.spec.max_episode_steps == 100
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (4,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
+    assert {"goal_distance", "distractor_displacement", "pusher", "target_object"} <= set(info)
+    assert env.render().shape == (32, 32, 3)
+    env.close()
+
+
+def test_env_checkers_pass_without_warnings():
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gymnasium.make(sim.PUSHER_ID)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env.unwrapped)
+        sb3_check_env(env)
+    env.close()
+
+
+def test_observation_reward_and_info(env):
+    env.reset(seed=3)
+    obs, reward, terminated, truncated, info = env.step(np.array([0.5, -1.0], dtype=np.float32))
+    np.testing.assert_allclose(obs[:2], env.pusher(), atol=1e-6)
+    np.testing.assert_allclose(obs[2:], [0.5 * MAX_SPEED, -MAX_SPEED], atol=0.02)  # velocity follows
+    assert info["goal_distance"] == pytest.approx(
+        float(np.linalg.norm(env.target_object() - env.goal)), abs=1e-6
+    )
+    assert reward == -info["goal_distance"] and not terminated and not truncated
+    np.testing.assert_array_equal(env.true_positions(), np.stack([env.target_object(), env.distractor()]))
+
+
+def test_deterministic_under_seed():
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(10, 2)).astype(np.float32)
+    runs = []
+    for _ in range(2):
+        e = PusherEnv(image_size=32)
+        obs, _ = e.reset(seed=11)
+        observations, frames, points = [obs], [e.render()], [e.true_positions()]
+        for a in actions:
+            observations.append(e.step(a)[0])
+            frames.append(e.render())
+            points.append(e.true_positions())
+        runs.append((np.stack(observations), np.stack(frames), np.stack(points), e.goal))
+        e.close()
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = PusherEnv(image_size=32)
+    other.reset(seed=12)
+    assert not np.array_equal(other.true_positions(), runs[0][2][0])
+    other.close()
+
+
+def test_random_layouts_put_objects_near_the_pusher(env):
+    for seed in range(30):
+        env.reset(seed=seed)
+        pusher, target, distractor = env.pusher(), env.target_object(), env.distractor()
+        (low, high), (_, far) = RANDOM_OBJECT_GAP
+        assert low - 1e-6 <= np.linalg.norm(target - pusher) <= high + 1e-6 and high < 0.08
+        assert np.linalg.norm(distractor - pusher) <= far + 1e-6
+        assert np.linalg.norm(distractor - target) >= MIN_OBJECT_SEPARATION - 1e-6
+        assert np.abs(np.stack([target, distractor])).max() <= RANDOM_OBJECT_RANGE + 1e-6
+
+
+def test_random_pushing_moves_objects_and_the_action_is_recoverable(env):
+    """Random data (as `dpn collect` makes it): the pusher's displacement is the action times ~3 cm,
+    and the target moves more than 1 cm in a good share of episodes."""
+    actions, moves, target_moved = [], [], []
+    for index in range(50):
+        ep = collect_episode(env, seed=0, index=index, length=15)
+        pusher = ep["states"][:, :2]
+        actions.append(ep["actions"])
+        moves.append(np.diff(pusher, axis=0))
+        target_moved.append(np.linalg.norm(ep["true_pos"][-1, 0] - ep["true_pos"][0, 0]) > 0.01)
+    a, d = np.concatenate(actions), np.concatenate(moves)
+    for axis in range(2):
+        corr = np.corrcoef(a[:, axis], d[:, axis])[0, 1]
+        assert corr >= 0.9, f"axis {axis}: corr(commanded, realised displacement) = {corr:.3f}"
+    assert 0.025 < np.abs(d).max() < 0.035  # ~MAX_SPEED x dt at full speed
+    assert np.mean(target_moved) >= 0.25, f"target moved in only {np.mean(target_moved):.0%} of episodes"
+
+
+def test_distance_ignores_the_pusher_alone_and_follows_a_push():
+    env = PusherEnv(task=0, image_size=32)
+    _, info0 = env.reset(seed=0)
+    # Pusher alone, far from both objects: nothing but the pusher moves.
+    env.set_positions(pusher=(0.0, -0.15))
+    before = env.true_positions()
+    for a in ([1.0, 0.0], [-1.0, 0.3], [0.0, 0.0]):
+        _, _, _, _, info = env.step(np.array(a, dtype=np.float32))
+    np.testing.assert_allclose(env.true_positions(), before, atol=1e-6)
+    assert info["goal_distance"] == pytest.approx(info0["goal_distance"], abs=1e-6)
+    assert info["distractor_displacement"] < 1e-6
+    # Pusher behind the target, pushing it towards the goal: the distance falls, the distractor stays.
+    target, goal = env.target_object(), env.goal
+    direction = (goal - target) / np.linalg.norm(goal - target)
+    env.set_positions(pusher=target - 0.05 * direction)
+    for _ in range(5):
+        _, _, _, _, info = env.step(direction.astype(np.float32))
+    assert info["goal_distance"] < info0["goal_distance"] - 0.05
+    assert info["distractor_displacement"] < 1e-6
+    env.close()
+
+
+def test_objects_and_pusher_are_visible_where_they_are(env):
+    for seed in range(8):
+        env.reset(seed=seed)
+        frame = env.render()
+        red, green, blue = _patch(frame, env.target_object())
+        assert red > green + 80 and red > blue + 80, f"seed {seed}: target {red, green, blue}"
+        red, green, blue = _patch(frame, env.distractor())  # blue-and-white checks
+        assert blue > red + 40 and blue > green + 20, f"seed {seed}: distractor {red, green, blue}"
+        red, green, blue = frame[_pixel(env.pusher(), 64)].astype(int)
+        assert green > red + 60 and green > blue + 60, f"seed {seed}: pusher {red, green, blue}"
+
+
+def test_tasks_are_fixed_and_goal_images_show_the_target_at_its_goal():
+    env = PusherEnv(task=0, image_size=64)
+    assert NUM_TASKS >= 4
+    for task in range(NUM_TASKS):
+        env.task = task
+        env.reset(seed=task)
+        spec = TASKS[task]
+        np.testing.assert_allclose(env.pusher(), spec.pusher, atol=1e-6)
+        np.testing.assert_allclose(env.true_positions(), [spec.target, spec.distractor], atol=1e-6)
+        start, goal = env.render(), env.goal_image()
+        assert np.linalg.norm(np.subtract(spec.goal, spec.target)) > 0.1
+        # The target left its start and appears at its goal; the distractor is in both images.
+        assert not np.array_equal(_patch(start, env.target_object()), _patch(goal, env.target_object()))
+        red, green, blue = _patch(goal, env.goal)
+        assert red > green + 80 and red > blue + 80, f"task {task}: goal pixel {red, green, blue}"
+        np.testing.assert_array_equal(_patch(start, env.distractor()), _patch(goal, env.distractor()))
+        assert np.linalg.norm(env.park_position() - env.goal) > 0.1
+    env.close()
+
+
+def test_goal_image_matches_goal_layout_and_leaves_episode_alone():
+    env, twin = PusherEnv(task=2, image_size=48), PusherEnv(task=2, image_size=48)
+    for e in (env, twin):
+        e.reset(seed=7)
+        e.step(np.array([0.3, -0.8], dtype=np.float32))
+    state, frame = env.state(), env.render()
+    goal = env.goal_image()
+    np.testing.assert_array_equal(env.state(), state)
+    np.testing.assert_array_equal(env.render(), frame)
+    action = np.array([-0.5, 0.5], dtype=np.float32)
+    np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
+    env.reset(seed=7)
+    env.set_positions(pusher=env.park_position(), target=env.goal)
+    np.testing.assert_array_equal(env.render(), goal)
+    assert env.step(np.zeros(2, dtype=np.float32))[4]["goal_distance"] < 1e-6
+    env.close()
+    twin.close()
+
+
+def test_pusher_stays_in_its_range(env):
+    env.reset(seed=0)
+    for _ in range(20):
+        obs = env.step(np.array([1.0, -1.0], dtype=np.float32))[0]
+    assert env.observation_space.contains(obs)
+    np.testing.assert_allclose(env.pusher(), [PUSHER_RANGE, -PUSHER_RANGE], atol=0.005)
+
+
+def test_collect_round_trip(tmp_path: Path):
+    out = tmp_path / "pusher"
+    assert main(["--env", "pusher", "--episodes", "3", "--size", "32", "--seed", "2", "--out", str(out)]) == 0
+    ds = Dataset.open(out)
+    meta = ds.manifest
+    assert (meta["env_id"], meta["length"], meta["true_pos_names"]) == (
+        sim.PUSHER_ID,
+        15,
+        ["target", "distractor"],
+    )
+    assert (meta["action_dim"], meta["state_dim"]) == (2, 16) and "velocities" in meta["policy"]
+    eps = ds.load()
+    assert eps["images"].shape == (3, 16, 32, 32, 3) and eps["true_pos"].shape == (3, 16, 2, 2)
+    assert eps["actions"].shape == (3, 15, 2) and eps["goal_pos"].shape == (3, 2)
+    env = PusherEnv(image_size=32)
+    again = collect_episode(env, seed=2, index=1, length=15)
+    env.close()
+    assert set(again) == set(eps)
+    for name, array in again.items():
+        np.testing.assert_array_equal(eps[name][1], array)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"task": -1}, "task"),
+        ({"task": NUM_TASKS}, "task"),
+        ({"task": 0.5}, "task"),
+        ({"image_size": 8}, "image_size"),
+        ({"render_mode": "human"}, "render_mode"),
+        ({"frame_skip": 0}, "frame_skip"),
+    ],
+)
+def test_bad_constructor_args(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        PusherEnv(**kwargs)

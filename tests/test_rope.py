@@ -1,0 +1,237 @@
+"""dpn/Rope-v0: API conformance, determinism, visibility, rope physics and the collect round trip."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+
+import sim
+from sim.collect import collect_episode, main
+from sim.dataset import Dataset
+from sim.rope import (
+    GRIPPER_RANGE,
+    NUM_PEARLS,
+    NUM_TASKS,
+    PEARL_RADIUS,
+    PEARL_RANGE,
+    SPACING,
+    TASK_NAMES,
+    TASKS,
+    VIEW,
+    RopeEnv,
+    rope_shape,
+)
+
+
+@pytest.fixture
+def env():
+    env = RopeEnv(image_size=64)
+    yield env
+    env.close()
+
+
+def _pixel(xy: np.ndarray, size: int) -> tuple[int, int]:
+    """(row, col) of a world point in the top-down image: image up is +y, right is +x."""
+    col = int((xy[0] + VIEW / 2) / VIEW * size)
+    row = int((VIEW / 2 - xy[1]) / VIEW * size)
+    return row, col
+
+
+def _to_action(xy) -> np.ndarray:
+    return (np.asarray(xy, dtype=np.float32) / GRIPPER_RANGE).astype(np.float32)
+
+
+def test_registered_and_made():
+    env = gymnasium.make(sim.ROPE_ID, image_size=32)
+    assert env.spec is not None and env.spec.max_episode_steps == 10
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (4,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
+    assert {"goal_distance", "gripper", "pearls"} <= set(info)
+    assert env.render().shape == (32, 32, 3)
+    env.close()
+
+
+def test_env_checkers_pass_without_warnings():
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gymnasium.make(sim.ROPE_ID)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env.unwrapped)
+        sb3_check_env(env)
+    env.close()
+
+
+def test_action_is_where_the_gripper_goes_and_reward_is_the_pearl_distance(env):
+    env.reset(seed=3)
+    start = env.gripper()
+    obs, reward, terminated, truncated, info = env.step(np.array([0.5, -1.0], dtype=np.float32))
+    np.testing.assert_allclose(env.gripper(), [0.5 * GRIPPER_RANGE, -GRIPPER_RANGE], atol=1e-6)
+    np.testing.assert_allclose(obs, [*env.gripper(), *((env.gripper() - start) / env.dt)], atol=1e-5)
+    expected = np.linalg.norm(env.pearls() - env.goal, axis=1).mean()
+    assert info["goal_distance"] == pytest.approx(float(expected), abs=1e-6)
+    assert reward == -info["goal_distance"] and not terminated and not truncated
+    np.testing.assert_array_equal(env.true_positions(), env.pearls())
+
+
+def test_deterministic_under_seed():
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(6, 2)).astype(np.float32)
+    runs = []
+    for _ in range(2):
+        e = RopeEnv(image_size=32)
+        obs, _ = e.reset(seed=21)
+        observations, frames, points = [obs], [e.render()], [e.pearls()]
+        for a in actions:
+            observations.append(e.step(a)[0])
+            frames.append(e.render())
+            points.append(e.pearls())
+        runs.append((np.stack(observations), np.stack(frames), np.stack(points), e.goal))
+        e.close()
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = RopeEnv(image_size=32)
+    other.reset(seed=22)
+    assert not np.array_equal(other.pearls(), runs[0][2][0])
+    other.close()
+
+
+def test_random_data_stable_rope_moving_and_gripper_displacement_recoverable(env):
+    """As `dpn collect` makes it: the gripper arrives where it is sent, the rope stays a rope (no
+    stretched links, no pearls inside each other, all on the table) and is pushed in most episodes."""
+    commanded, realised, rope_moved = [], [], []
+    for index in range(12):
+        ep = collect_episode(env, seed=0, index=index, length=10)
+        gripper, pearls = ep["states"][:, :2], ep["true_pos"]
+        commanded.append(ep["actions"] * GRIPPER_RANGE - gripper[:-1])
+        realised.append(np.diff(gripper, axis=0))
+        assert np.isfinite(ep["states"]).all()
+        links = np.linalg.norm(np.diff(pearls, axis=1), axis=-1)
+        assert links.max() < SPACING + 0.002, f"episode {index}: a link stretched to {links.max():.4f} m"
+        gaps = np.linalg.norm(pearls[:, :, None] - pearls[:, None], axis=-1)[
+            :, *np.triu_indices(NUM_PEARLS, 1)
+        ]
+        assert gaps.min() > 2 * PEARL_RADIUS - 0.004, f"episode {index}: pearls overlap ({gaps.min():.4f} m)"
+        assert np.abs(pearls).max() <= PEARL_RANGE + 0.002
+        assert np.abs(ep["states"][-1, 2 + 2 * NUM_PEARLS :]).max() < 0.05  # settled by the frame
+        rope_moved.append(np.linalg.norm(pearls[-1] - pearls[0], axis=-1).mean() > 0.01)
+    c, r = np.concatenate(commanded), np.concatenate(realised)
+    for axis in range(2):
+        corr = np.corrcoef(c[:, axis], r[:, axis])[0, 1]
+        assert corr >= 0.9, f"axis {axis}: corr(commanded, realised displacement) = {corr:.3f}"
+    assert np.mean(rope_moved) >= 0.5, f"the rope moved in only {np.mean(rope_moved):.0%} of episodes"
+
+
+def test_distance_ignores_the_gripper_alone_and_follows_a_push():
+    env = RopeEnv(task=3, image_size=32)  # straight rope along y = -0.04, goal 10 cm above it
+    _, info0 = env.reset(seed=0)
+    before = env.pearls()
+    for xy in ((0.14, -0.14), (0.14, 0.14), (-0.14, 0.14), (-0.14, -0.12)):  # around, never across
+        _, _, _, _, info = env.step(_to_action(xy))
+    np.testing.assert_allclose(env.pearls(), before, atol=1e-6)
+    assert info["goal_distance"] == pytest.approx(info0["goal_distance"], abs=1e-6)
+    # From below the rope's middle, straight up through where it lies: it is pushed towards the goal.
+    env.set_positions(gripper=(0.0, -0.12))
+    _, _, _, _, info = env.step(_to_action((0.0, 0.04)))
+    assert info["goal_distance"] < info0["goal_distance"] - 0.03
+    env.close()
+
+
+def test_rope_is_visible_with_distinguishable_ends(env):
+    for seed in range(6):
+        env.reset(seed=seed)
+        frame = env.render().astype(int)
+        first, last = env.pearls()[0], env.pearls()[-1]
+        red, green, blue = frame[_pixel(first, 64)]
+        assert red > blue + 80 and green > blue + 60, f"seed {seed}: pearl 0 {red, green, blue} is not yellow"
+        red, green, blue = frame[_pixel(last, 64)]
+        assert red > green + 40 and blue > green + 40, (
+            f"seed {seed}: pearl 6 {red, green, blue} is not purple"
+        )
+        red, green, blue = frame[_pixel(env.gripper(), 64)]
+        assert blue > red + 60 and blue > green + 40, f"seed {seed}: gripper {red, green, blue} is not blue"
+
+
+def test_tasks_are_the_four_shapes_and_goal_images_show_them():
+    assert TASK_NAMES == ("straight", "arc", "S", "displaced") and NUM_TASKS == 4
+    env = RopeEnv(task=0, image_size=64)
+    for task in range(NUM_TASKS):
+        env.task = task
+        _, info = env.reset(seed=task)
+        np.testing.assert_allclose(env.pearls(), TASKS[task].start, atol=1e-6)
+        np.testing.assert_allclose(env.goal, TASKS[task].goal, atol=1e-6)
+        assert info["goal_distance"] > 0.02
+        start, goal = env.render(), env.goal_image()
+        moved = np.linalg.norm(env.goal - env.pearls(), axis=1) > PEARL_RADIUS
+        assert moved.sum() >= 2
+        for pearl in np.flatnonzero(moved):  # where a pearl goes, the goal image differs from the start
+            r, c = _pixel(env.goal[pearl], 64)
+            assert np.any(start[r, c] != goal[r, c]), f"task {task}: pearl {pearl} not seen at its goal"
+        park = env.park_position()
+        assert np.linalg.norm(env.goal - park, axis=1).min() > 0.1
+    env.close()
+
+
+def test_goal_image_matches_goal_shape_and_leaves_episode_alone():
+    env, twin = RopeEnv(task=2, image_size=48), RopeEnv(task=2, image_size=48)
+    for e in (env, twin):
+        e.reset(seed=7)
+        e.step(np.array([0.3, -0.8], dtype=np.float32))
+    state, frame = env.state(), env.render()
+    goal = env.goal_image()
+    np.testing.assert_array_equal(env.state(), state)
+    np.testing.assert_array_equal(env.render(), frame)
+    action = np.array([-0.5, 0.5], dtype=np.float32)
+    np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
+    env.set_positions(pearls=env.goal, gripper=env.park_position())
+    np.testing.assert_array_equal(env.render(), goal)
+    assert (
+        env.step(_to_action(env.park_position().clip(-GRIPPER_RANGE, GRIPPER_RANGE)))[4]["goal_distance"]
+        < 1e-4
+    )
+    env.close()
+    twin.close()
+
+
+def test_rope_shape_checks_its_input():
+    np.testing.assert_allclose(rope_shape(np.zeros(5)).mean(axis=0), 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="turns"):
+        rope_shape(np.zeros(6))
+
+
+def test_collect_round_trip(tmp_path: Path):
+    out = tmp_path / "rope"
+    assert main(["--env", "rope", "--episodes", "2", "--size", "32", "--seed", "4", "--out", str(out)]) == 0
+    ds = Dataset.open(out)
+    meta = ds.manifest
+    assert (meta["env_id"], meta["length"], meta["state_dim"]) == (sim.ROPE_ID, 10, 30)
+    assert meta["true_pos_names"] == [f"pearl{i}" for i in range(NUM_PEARLS)] and "position" in meta["policy"]
+    eps = ds.load()
+    assert eps["images"].shape == (2, 11, 32, 32, 3) and eps["true_pos"].shape == (2, 11, NUM_PEARLS, 2)
+    assert eps["actions"].shape == (2, 10, 2) and eps["goal_pearls"].shape == (2, NUM_PEARLS, 2)
+    env = RopeEnv(image_size=32)
+    again = collect_episode(env, seed=4, index=1, length=10)
+    env.close()
+    assert set(again) == set(eps)
+    for name, array in again.items():
+        np.testing.assert_array_equal(eps[name][1], array)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"task": -1}, "task"),
+        ({"task": NUM_TASKS}, "task"),
+        ({"task": "S"}, "task"),
+        ({"image_size": 200}, "image_size"),
+        ({"render_mode": "human"}, "render_mode"),
+        ({"frame_skip": 0}, "frame_skip"),
+    ],
+)
+def test_bad_constructor_args(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        RopeEnv(**kwargs)
