@@ -38,7 +38,9 @@ def _parser(commands: dict[str, tuple[str, str]]) -> argparse.ArgumentParser:
         + "\n".join(f"  {name:<14}{summary}" for name, (_, summary) in commands.items())
         + "\n\nRun `dpn <subcommand> --help` for its options.",
     )
-    parser.add_argument("command", choices=list(commands), metavar="<subcommand>", help="one of the subcommands below")
+    parser.add_argument(
+        "command", choices=list(commands), metavar="<subcommand>", help="one of the subcommands below"
+    )
     return parser
 
 

@@ -30,7 +30,7 @@ def build_service(settings: Settings) -> tuple[Service, Batcher]:
     goal_store = GoalStore(settings.goals_db)
     metrics.goals.set(len(goal_store))
     registry = Registry(settings, goal_store, metrics)
-    batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics)
+    batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics, settings.max_queue_images)
     inference = Inference(registry, batcher, goal_store, settings.max_batch)
     return Service(settings, metrics, goal_store, registry, inference), batcher
 
@@ -76,12 +76,20 @@ def create_app(settings: Settings) -> FastAPI:
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, exc: ServiceError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        if exc.status == 503:
+            headers = {"Retry-After": "1"}
         return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(WireError)
     async def wire_error(request: Request, exc: WireError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=400)
 
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimit,
+        max_bytes=settings.max_body_bytes,
+        max_inflight=settings.max_inflight,
+        body_timeout_s=settings.body_timeout_s,
+        metrics=service.metrics,
+    )
     app.add_middleware(RequestMetrics, metrics=service.metrics)  # outermost: it also counts 413s
     return app

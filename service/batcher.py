@@ -5,6 +5,12 @@ Callers (the HTTP event loop, Zenoh worker threads) `submit` a block of images f
 takes the first waiting block, gathers more for up to `max_delay_ms` or until `max_batch` images,
 and runs one forward pass per version among them (a block is computed by the version it was
 submitted with, so a swap never moves a request to another version). The event loop only awaits.
+
+The wait is adaptive: it is only spent when there is evidence of concurrent callers (the last pass
+was shared, or more blocks are already queued). A lone sequential caller would otherwise pay
+`max_delay_ms` on every request for nothing; under load, passes are shared and the wait fills them.
+At most `max_queue_images` images wait at any time: beyond that `submit` answers 503 at once, so a
+flood costs a refusal, not memory.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from service.errors import ServiceError
 from service.metrics import Metrics
 from service.registry import ServedVersion
 
@@ -33,12 +40,18 @@ class Block(NamedTuple):
 class Batcher:
     """One worker thread that coalesces submitted blocks into forward passes."""
 
-    def __init__(self, max_batch: int, max_delay_ms: float, metrics: Metrics) -> None:
+    def __init__(
+        self, max_batch: int, max_delay_ms: float, metrics: Metrics, max_queue_images: int = 1 << 30
+    ) -> None:
         self.max_batch = max_batch
         self.max_delay = max_delay_ms / 1000.0
         self.metrics = metrics
+        self.max_queue_images = max_queue_images
         self._queue: queue.Queue[Block | None] = queue.Queue()
         self._carry: Block | None = None
+        self._queued = 0  # images submitted and not yet taken into a pass
+        self._queued_lock = threading.Lock()
+        self._last_shared = True  # the first burst is assumed concurrent
         self._thread = threading.Thread(target=self._run, name="dpn-batcher", daemon=True)
         self.passes = 0  # forward passes run (tests compare it with the number of requests)
 
@@ -55,8 +68,22 @@ class Batcher:
         if not self._thread.is_alive():
             future.set_exception(RuntimeError("the batcher is not running"))
             return future
+        n = len(images)
+        with self._queued_lock:
+            if self._queued + n > self.max_queue_images:
+                self.metrics.overloaded.inc()
+                raise ServiceError(
+                    503,
+                    f"overloaded: {self._queued} images are waiting (max_queue_images "
+                    f"{self.max_queue_images}); retry later",
+                )
+            self._queued += n
         self._queue.put(Block(served, images, future))
         return future
+
+    def _taken(self, block: Block) -> None:
+        with self._queued_lock:
+            self._queued -= len(block.images)
 
     def _gather(self) -> list[Block] | None:
         first = self._carry if self._carry is not None else self._queue.get()
@@ -64,7 +91,8 @@ class Batcher:
         if first is None:
             return None
         blocks, total = [first], len(first.images)
-        deadline = time.monotonic() + self.max_delay
+        wait = self._last_shared or not self._queue.empty()
+        deadline = time.monotonic() + (self.max_delay if wait else 0.0)
         while total < self.max_batch:
             timeout = deadline - time.monotonic()
             try:
@@ -83,11 +111,16 @@ class Batcher:
 
     def _run(self) -> None:
         while (blocks := self._gather()) is not None:
+            self._last_shared = len(blocks) > 1
             groups: dict[int, list[Block]] = {}
             for block in blocks:
                 groups.setdefault(id(block.served), []).append(block)
             for group in groups.values():
-                self._forward(group)
+                try:
+                    self._forward(group)
+                finally:
+                    for block in group:
+                        self._taken(block)
 
     def _forward(self, group: list[Block]) -> None:
         served = group[0].served

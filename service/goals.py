@@ -1,5 +1,8 @@
 """The goal registry: goal images by id, kept in SQLite so they survive a restart.
 
+The same file records each model's active version (and the highest version seen), so a restart
+serves what ops last activated (a rollback included) rather than whatever is newest on disk.
+
 The process that serves them owns the file; all goals are also held in memory (they are small, and
 every reward request looks one up). Each write gets a new revision, so an embedding cached for an
 older image of the same id is never used (embeddings are cached per model version, in registry.py).
@@ -31,6 +34,15 @@ CREATE TABLE IF NOT EXISTS goals (
 """
 
 
+ACTIVE_SCHEMA = """
+CREATE TABLE IF NOT EXISTS active_versions (
+    name     TEXT PRIMARY KEY,
+    version  INTEGER NOT NULL,     -- the active version
+    seen_max INTEGER NOT NULL      -- the highest version present when it was recorded
+)
+"""
+
+
 class Goal(NamedTuple):
     goal_id: str
     image: np.ndarray  # uint8 [H, W, 3], read-only
@@ -54,6 +66,7 @@ class GoalStore:
         self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(SCHEMA)
+        self._db.execute(ACTIVE_SCHEMA)
         self._goals: dict[str, Goal] = {}
         for goal_id, h, w, pixels, revision, updated_at in self._db.execute(
             "SELECT goal_id, height, width, pixels, revision, updated_at FROM goals"
@@ -93,6 +106,18 @@ class GoalStore:
             found = self._goals.pop(goal_id, None) is not None
             self._db.execute("DELETE FROM goals WHERE goal_id = ?", (goal_id,))
         return found
+
+    def record_active(self, name: str, version: int, seen_max: int) -> None:
+        with self._lock:
+            self._db.execute(
+                "INSERT OR REPLACE INTO active_versions VALUES (?, ?, ?)", (name, version, seen_max)
+            )
+
+    def recorded_active(self) -> dict[str, tuple[int, int]]:
+        """(active version, highest version seen) per model name, as last recorded."""
+        with self._lock:
+            rows = self._db.execute("SELECT name, version, seen_max FROM active_versions").fetchall()
+        return {name: (int(version), int(seen_max)) for name, version, seen_max in rows}
 
     def close(self) -> None:
         with self._lock:

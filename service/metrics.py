@@ -52,6 +52,11 @@ class Metrics:
             ["model"],
             registry=r,
         )
+        self.overloaded = Counter(
+            "dpn_overloaded",
+            "Requests refused with 503 because the queue or in-flight bound was reached",
+            registry=r,
+        )
         self.goals = Gauge("dpn_goals", "Registered goal images", registry=r)
 
     def render(self) -> bytes:

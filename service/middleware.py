@@ -1,7 +1,9 @@
-"""ASGI middleware: the body-size limit (413 before any parsing) and per-route request metrics."""
+"""ASGI middleware: the body-size limit and in-flight bound (both answered before any parsing), and
+per-route request metrics."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 
@@ -9,51 +11,88 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.metrics import Metrics
 
-# A client that sends far past the limit is cut off instead of drained to the end.
-DRAIN_LIMIT = 64 << 20
+# A declared body this far past the limit is not worth receiving: the 413 closes the connection.
+# Below it, the server discards the rest as it arrives (holding none of it), so the client can
+# finish sending and read the 413 on a connection it keeps.
+CLOSE_BEYOND = 8 << 20
+
+# Requests that queue for a forward pass: bounded in number, so a flood costs refusals, not memory.
+INFERENCE_PATHS = frozenset({"/v1/embed", "/v1/reward"})
 
 
-async def _send_json(send: Send, status: int, detail: str) -> None:
+async def _send_json(
+    send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
     body = json.dumps({"detail": detail}).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.start", "status": status, "headers": headers + (extra or [])})
     await send({"type": "http.response.body", "body": body})
 
 
 class BodyLimit:
-    """Reads the whole body (as FastAPI would), answering 413 once it passes `max_bytes`."""
+    """Bounds each request body (413) and the inference requests in progress (503).
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    A Content-Length over `max_bytes` is answered from the headers alone; a body without one is
+    counted as it streams in and refused the moment it passes the limit. Only bodies within the
+    limit are held (whole, as FastAPI would), and at most `max_inflight` inference requests are.
+    """
+
+    def __init__(
+        self, app: ASGIApp, max_bytes: int, max_inflight: int, metrics: Metrics, body_timeout_s: float = 30.0
+    ) -> None:
         self.app = app
+        self.body_timeout_s = body_timeout_s
         self.max_bytes = max_bytes
+        self.max_inflight = max_inflight
+        self.metrics = metrics
+        self.inflight = 0  # only touched on the event loop: no lock needed
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        counted = scope["path"] in INFERENCE_PATHS
+        if counted and self.inflight >= self.max_inflight:
+            self.metrics.overloaded.inc()
+            detail = f"overloaded: {self.inflight} requests in progress (max_inflight {self.max_inflight}); retry later"
+            await _send_json(send, 503, detail, [(b"retry-after", b"1")])
+            return
+        if counted:
+            self.inflight += 1
+        try:
+            await self._limited(scope, receive, send)
+        finally:
+            if counted:
+                self.inflight -= 1
+
+    async def _limited(self, scope: Scope, receive: Receive, send: Send) -> None:
         too_large = f"request body is over max_body_bytes ({self.max_bytes} bytes)"
         for name, value in scope["headers"]:
             if name == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
-                await self._drain(receive, int(value))
-                await _send_json(send, 413, too_large)
+                close = int(value) - self.max_bytes > CLOSE_BEYOND
+                await _send_json(send, 413, too_large, [(b"connection", b"close")] if close else None)
                 return
         chunks: list[bytes] = []
         total = 0
         more = True
         while more:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), self.body_timeout_s)
+            except TimeoutError:
+                detail = f"request body stalled for over body_timeout_s ({self.body_timeout_s} s)"
+                await _send_json(send, 408, detail, [(b"connection", b"close")])
+                return
             if message["type"] == "http.disconnect":
                 return
             chunk = message.get("body", b"")
             total += len(chunk)
             more = message.get("more_body", False)
             if total > self.max_bytes:
-                if more:
-                    await self._drain(receive, DRAIN_LIMIT)
-                await _send_json(send, 413, too_large)
+                await _send_json(send, 413, too_large, [(b"connection", b"close")] if more else None)
                 return
             chunks.append(chunk)
         body = b"".join(chunks)
+        del chunks
         replayed = False
 
         async def replay() -> Message:
@@ -64,18 +103,6 @@ class BodyLimit:
             return await receive()
 
         await self.app(scope, replay, send)
-
-    @staticmethod
-    async def _drain(receive: Receive, limit: int) -> None:
-        # Reading the rest lets the client finish sending and read the 413 instead of a reset.
-        seen = 0
-        while seen <= min(limit, DRAIN_LIMIT):
-            message = await receive()
-            if message["type"] != "http.request":
-                return
-            seen += len(message.get("body", b""))
-            if not message.get("more_body", False):
-                return
 
 
 FIXED_PATHS = {

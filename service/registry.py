@@ -39,22 +39,34 @@ class ServedVersion:
     """One loaded, verified encoder version and the goal embeddings it computed."""
 
     def __init__(
-        self, name: str, version: int, encoder: nn.Module, manifest: Manifest, device: torch.device
+        self,
+        name: str,
+        version: int,
+        encoder: nn.Module,
+        manifest: Manifest,
+        device: torch.device,
+        precision: str = "fp32",
     ) -> None:
         self.name = name
         self.version = version
         self.encoder = encoder
         self.manifest = manifest
         self.device = device
+        self.precision = precision  # "fp32" or "bf16" (autocast); the registry decides at load
         self.image_size = manifest.input.image_size
         self.loaded_at = time.time()
         self._goal_cache: dict[str, tuple[int, np.ndarray]] = {}
+        self.bf16_error: float | None = None  # max |bf16 - fp32| on the probe images, if measured
 
-    def forward(self, images: np.ndarray) -> np.ndarray:
+    def forward(self, images: np.ndarray, precision: str | None = None) -> np.ndarray:
         """uint8 [N, S, S, 3] -> float32 embeddings [N, D]; called from the batcher's worker thread."""
         if not images.flags.writeable:
             images = images.copy()  # torch refuses to wrap read-only memory (np.frombuffer of a body)
-        with torch.inference_mode():
+        bf16 = (precision or self.precision) == "bf16"
+        with (
+            torch.inference_mode(),
+            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16),
+        ):
             batch = torch.from_numpy(images).to(self.device, non_blocking=True)
             return self.encoder(batch).float().cpu().numpy()
 
@@ -92,6 +104,21 @@ class ModelState:
     seen: set[int] = field(default_factory=set)
 
 
+def bf16_probe_images(size: int, count: int = 8, seed: int = 0) -> np.ndarray:
+    """Images with structure (smooth colour fields with a few bright blobs), like rendered scenes."""
+    rng = np.random.default_rng(seed)
+    ys, xs = np.mgrid[0:size, 0:size] / size
+    out = np.empty((count, size, size, 3), np.uint8)
+    for i in range(count):
+        base = rng.uniform(0, 255, 3) * (1 - 0.5 * ys[..., None]) + rng.uniform(-60, 60, 3) * xs[..., None]
+        for _ in range(3):
+            cy, cx, r = rng.uniform(0.1, 0.9), rng.uniform(0.1, 0.9), rng.uniform(0.04, 0.15)
+            blob = ((ys - cy) ** 2 + (xs - cx) ** 2) < r * r
+            base[blob] = rng.uniform(0, 255, 3)
+        out[i] = np.clip(base, 0, 255).astype(np.uint8)
+    return out
+
+
 def pick_device(setting: str) -> torch.device:
     if setting == "cuda" or (setting == "auto" and torch.cuda.is_available()):
         # A reward must not depend on the card it ran on: TF32 convolutions shift feature points
@@ -115,6 +142,7 @@ class Registry:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.started = threading.Event()  # set once the first scan of the repository is done
+        self._recorded = goals.recorded_active()  # what was active before a restart
 
     # ------------------------------------------------------------ lifecycle
 
@@ -203,6 +231,7 @@ class Registry:
                     "loaded": served is not None,
                     "active": state.active is not None and state.active.version == v,
                     "refused": state.refused.get(v),
+                    "precision": served.precision if served else None,
                     "manifest": served.manifest.model_dump(mode="json") if served else None,
                 }
             )
@@ -216,6 +245,8 @@ class Registry:
         for name in names:
             with self._lock:
                 state = self._states.setdefault(name, ModelState(name))
+                if state.active is None and name in self._recorded:
+                    self._restore(state, *self._recorded.pop(name))
                 new = [v for v in list_versions(self.settings.repo, name) if v not in state.seen]
                 # Newest first: a refused newest falls back to the one before it, and older ones
                 # that appeared together are only recorded (ops can still activate them).
@@ -227,6 +258,22 @@ class Registry:
                         self._switch(state, served)
                         break
                 state.seen.update(new)
+                if new and state.active is not None:
+                    self.goals.record_active(name, state.active.version, max(state.seen))
+
+    def _restore(self, state: ModelState, version: int, seen_max: int) -> None:
+        """After a restart: the recorded active version again, and versions it had seen stay seen."""
+        present = list_versions(self.settings.repo, state.name)
+        if version not in present:
+            log.warning("%s: recorded active version %d is gone; taking the newest", state.name, version)
+            return
+        served = self._load(state, version)
+        if served is None:
+            state.seen.add(version)
+            return  # refused now (altered on disk?): fall back to the newest good version
+        self._switch(state, served)
+        state.seen.update(v for v in present if v <= seen_max)
+        log.info("%s: restored active version %d", state.name, version)
 
     def activate(self, name: str, version: int) -> ServedVersion:
         """Make `version` active (loading and verifying it first if needed); also the rollback path."""
@@ -261,6 +308,8 @@ class Registry:
             loaded = load_version(path, self.device)
             served = ServedVersion(state.name, version, loaded.encoder, loaded.manifest, self.device)
             self._warm_up(served)
+            if self.settings.precision == "bf16":
+                self._try_bf16(served)
             count = served.embed_goals(self.goals.all(), self.settings.max_batch)
         except CheckpointError as exc:
             self._refuse(state, version, str(exc))
@@ -288,6 +337,29 @@ class Registry:
             if not np.isfinite(out).all():
                 raise CheckpointError("warm-up output holds NaN or infinity")
 
+    def _try_bf16(self, served: ServedVersion) -> None:
+        """Serve `served` in bf16 only if its embeddings of probe images stay within the tolerance."""
+        size = served.image_size
+        probes = [np.zeros((1, size, size, 3), np.uint8), bf16_probe_images(size)]
+        goals = [g.image for g in self.goals.all()[:16] if g.image.shape[:2] == (size, size)]
+        if goals:
+            probes.append(np.stack(goals))
+        batch = np.concatenate(probes)
+        error = float(np.abs(served.forward(batch, "bf16") - served.forward(batch, "fp32")).max())
+        tolerance = self.settings.bf16_tolerance
+        if np.isfinite(error) and error <= tolerance:
+            served.precision = "bf16"
+            log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", served.name, served.version, error)
+        else:
+            log.warning(
+                "%s version %d stays in fp32: bf16 moves its embeddings by %.4f > bf16_tolerance %.4f",
+                served.name,
+                served.version,
+                error,
+                tolerance,
+            )
+        served.bf16_error = error
+
     def _refuse(self, state: ModelState, version: int, reason: str) -> None:
         state.refused[version] = reason
         self.metrics.refused.labels(state.name).inc()
@@ -311,5 +383,6 @@ class Registry:
                 previous.version if previous else None,
                 served.version,
             )
+        self.goals.record_active(state.name, served.version, max(state.seen | {served.version}))
         self.metrics.active_version.labels(state.name).set(served.version)
         self.metrics.loaded_versions.labels(state.name).set(len(state.loaded))

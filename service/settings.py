@@ -39,7 +39,17 @@ class Settings(BaseSettings):
     max_delay_ms: float = Field(default=2.0, ge=0)
     """How long the batcher waits for more requests once one has arrived."""
     max_body_bytes: int = Field(default=32 << 20, ge=1024)
-    """Largest request body accepted (413 above)."""
+    """Largest request body accepted (413 above, answered from the headers when they declare it)."""
+    body_timeout_s: float = Field(default=30.0, gt=0)
+    """Longest wait for the next piece of a request body (408 after): a stalled upload must not hold a slot."""
+    max_queue_images: int = Field(default=4096, ge=1)
+    """Most images waiting for a forward pass; requests beyond it get 503 at once (bounded memory)."""
+    max_inflight: int = Field(default=256, ge=1)
+    """Most /v1 inference requests (HTTP) or queries (Zenoh) in progress; more get 503 before their body is read."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Forward-pass precision: bf16 autocast (fast on CPUs with AMX) for versions that stay within bf16_tolerance."""
+    bf16_tolerance: float = Field(default=0.08, gt=0)
+    """Largest |bf16 - fp32| of any embedding coordinate (in [-1, 1]) on the probe images for a version to run in bf16 (trained encoders measure 0.02-0.06; docs/benchmarks.md)."""
     keep_versions: int = Field(default=2, ge=1)
     """Versions kept loaded per model (the active one included), for instant rollback."""
     poll_interval_s: float = Field(default=5.0, ge=0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -62,6 +63,8 @@ class ZenohServer:
         self.session: zenoh.Session | None = None
         self._pool = ThreadPoolExecutor(settings.zenoh_workers, thread_name_prefix="dpn-zenoh")
         self._declared: list[Any] = []
+        self._pending = 0  # queries handed to the pool and not yet answered
+        self._pending_lock = threading.Lock()
 
     def start(self) -> None:
         config = zenoh_config(
@@ -97,6 +100,21 @@ class ZenohServer:
         self, key: str, name: str, handler: Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]]
     ) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
+            # The pool's queue would hold every payload of a flood: past the bound, refuse at once.
+            with self._pending_lock:
+                full = self._pending >= self.settings.max_inflight
+                if not full:
+                    self._pending += 1
+            if full:
+                self.metrics.overloaded.inc()
+                self.metrics.requests.labels("zenoh", name, "503").inc()
+                self._reply_err(
+                    query,
+                    503,
+                    f"overloaded: {self.settings.max_inflight} queries in progress (max_inflight); retry later",
+                )
+                query.drop()
+                return
             self._pool.submit(self._answer, key, name, handler, query)
 
         return on_query
@@ -124,6 +142,8 @@ class ZenohServer:
             self._reply_err(query, 500, f"internal error: {type(exc).__name__}: {exc}")
         finally:
             query.drop()
+            with self._pending_lock:
+                self._pending -= 1
             self.metrics.requests.labels("zenoh", name, str(status)).inc()
             self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - start)
 
@@ -139,7 +159,12 @@ class ZenohServer:
     def _request(query: zenoh.Query) -> tuple[list[np.ndarray], dict[str, Any]]:
         if query.payload is None:
             raise ServiceError(400, "the query has no payload: send DPN tensor frames (docs/wire.md)")
-        frames = decode_frames(query.payload.to_bytes())
+        try:
+            frames = decode_frames(query.payload.to_bytes())
+        except WireError:
+            raise
+        except (ValueError, OverflowError) as exc:  # dims whose product overflows int64 (metric.wire)
+            raise ServiceError(400, f"frame shape is impossibly large ({exc})") from exc
         meta = decode_attachment(query.attachment.to_bytes() if query.attachment is not None else None)
         return frames, meta
 

@@ -83,6 +83,8 @@ def parse_npy(raw: bytes, what: str = "body") -> np.ndarray:
         return decode_npy(raw)
     except WireError as exc:
         raise ServiceError(400, f"{what}: {exc}") from exc
+    except (ValueError, OverflowError) as exc:  # a shape whose size overflows int64 (metric.wire)
+        raise ServiceError(400, f"{what}: npy shape is impossibly large ({exc})") from exc
 
 
 async def decode_pngs(texts: list[str], what: str, max_batch: int) -> np.ndarray:

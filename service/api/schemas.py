@@ -73,6 +73,7 @@ class VersionInfo(BaseModel):
     loaded: bool
     active: bool
     refused: str | None = Field(description="why it was refused at its last load, if it was")
+    precision: str | None = Field(default=None, description="fp32 or bf16 (autocast), when loaded")
     manifest: dict[str, Any] | None = Field(description="its manifest.json, when loaded")
 
 

@@ -24,7 +24,7 @@ from service_helpers import (
     wait_until,
 )
 
-from metric.checkpoint import MANIFEST, WEIGHTS, sha256_file, version_path
+from metric.checkpoint import MANIFEST, WEIGHTS, list_versions, sha256_file, version_path
 from metric.encoder import build_encoder
 
 
@@ -102,8 +102,12 @@ def test_a_bad_version_is_refused_and_the_active_one_serves_on(poll_server: Serv
     repo = poll_server.settings.repo
     with poll_server.client() as client:
         refused_before = refused_count(client.get("/metrics").text)
-        bad = add_version(repo, seed=7)
-        corrupt(version_path(repo, MODEL, bad))
+        # Corrupted in a scratch repository, then moved in whole: the poller never sees it half-made.
+        scratch = repo.parent / f"scratch-{case.replace(' ', '-')}"
+        made = add_version(scratch, seed=7)
+        corrupt(version_path(scratch, MODEL, made))
+        bad = max(list_versions(repo, MODEL)) + 1
+        version_path(scratch, MODEL, made).rename(version_path(repo, MODEL, bad))
 
         def refused_reason() -> str | None:
             versions = client.get(f"/v1/models/{MODEL}").json()["versions"]

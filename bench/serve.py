@@ -1,0 +1,468 @@
+"""Serving benchmark: one encoder, from the in-process forward pass (the ceiling) to every wire path.
+
+    .venv/bin/python bench/serve.py [--seconds 2] [--threads 1] [--out bench/results/serve.json]
+
+Rows, all with the same encoder version (the `cpu` preset architecture, random init) and the same
+torch thread count, in one process tree (this process is the client; servers are subprocesses):
+- ceiling: `encoder(images)` in this process, as the service calls it (uint8 in, float32 out);
+- http-json (base64 PNG), http-npy (binary body and reply), zenoh (DPN tensor frames): `dpn serve`;
+- litserve-png / litserve-npy: the same version behind LitServe (JSON bodies: PNGs, or base64 npy);
+- per precision (fp32, bf16 autocast) and batch size (1, 8, 64): images/s, p50 and p99 latency,
+  and the ratio of throughput to the ceiling's at the same batch size and precision;
+- batching: 16 concurrent single-image clients with dynamic batching on (max_batch 64) and off (1).
+HTTP rows use a minimal asyncio HTTP/1.1 keep-alive client so that the client's own cost stays small.
+Prints tables and writes JSON (rows + machine) to --out.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import torch
+import tyro
+
+from metric.checkpoint import load_version, save_version, version_path
+from metric.encoder import EncoderConfig, build_encoder
+from metric.wire import NPY_MEDIA_TYPE, decode_frames, decode_npy, encode_frames, encode_npy, encode_png
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class Config:
+    """Benchmark the serving paths against the in-process forward pass and against LitServe."""
+
+    image_size: int = 64
+    """Side of the square input images (the `cpu` preset architecture otherwise)."""
+    batch_sizes: tuple[int, ...] = (1, 8, 64)
+    """Images per request."""
+    precisions: tuple[str, ...] = ("fp32", "bf16")
+    """Forward precisions to run every row in."""
+    seconds: float = 2.0
+    """Measuring time per row (after warm-up)."""
+    threads: int = 1
+    """torch intra-op threads, the same for the ceiling and every server."""
+    clients: int = 16
+    """Concurrent single-image clients in the batching rows."""
+    max_delay_ms: float = 2.0
+    """The service's batching delay."""
+    litserve: bool = True
+    """Also run the LitServe peer (needs `pip install litserve`)."""
+    out: Path = Path("bench/results/serve.json")
+    """Where the JSON results go."""
+
+
+@dataclass
+class Row:
+    path: str
+    precision: str
+    batch: int
+    images_per_s: float
+    p50_ms: float
+    p99_ms: float
+    calls: int
+    ratio: float | None = None
+
+
+def summarize(path: str, precision: str, batch: int, latencies: list[float], elapsed: float) -> Row:
+    ms = np.array(latencies) * 1e3
+    return Row(
+        path, precision, batch, batch * len(ms) / elapsed, float(np.percentile(ms, 50)),
+        float(np.percentile(ms, 99)), len(ms),
+    )  # fmt: skip
+
+
+def measure(path: str, precision: str, batch: int, call: Callable[[], Any], seconds: float) -> Row:
+    for _ in range(3):
+        call()
+    latencies: list[float] = []
+    start = time.perf_counter()
+    while (now := time.perf_counter()) - start < seconds or len(latencies) < 5:
+        call()
+        latencies.append(time.perf_counter() - now)
+    return summarize(path, precision, batch, latencies, time.perf_counter() - start)
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+# ---------------------------------------------------------------- a small HTTP/1.1 client
+
+
+class RawHTTP:
+    """One keep-alive HTTP/1.1 connection over asyncio streams: a few tens of µs per request."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post(self, path: str, body: bytes, content_type: str, accept: str) -> bytes:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
+        assert self.reader is not None
+        head = (
+            f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {content_type}\r\n"
+            f"Accept: {accept}\r\nContent-Length: {len(body)}\r\n\r\n"
+        )
+        self.writer.writelines([head.encode(), body])
+        await self.writer.drain()
+        lines = (await self.reader.readuntil(b"\r\n\r\n")).decode("latin1").split("\r\n")
+        status = int(lines[0].split()[1])
+        length = next(
+            int(v) for k, _, v in (h.partition(":") for h in lines[1:]) if k.lower() == "content-length"
+        )
+        data = await self.reader.readexactly(length)
+        if status != 200:
+            raise RuntimeError(f"{path}: HTTP {status}: {data[:300]!r}")
+        return data
+
+
+def http_calls(port: int, kind: str, images: np.ndarray) -> tuple[Callable[[], Any], Callable[[], None]]:
+    """A blocking call (run on a private event loop) of one embed request of `kind` with `images`."""
+    loop = asyncio.new_event_loop()
+    conn = RawHTTP(port)
+    if kind == "http-npy":
+        body, ctype, accept, path = encode_npy(images), NPY_MEDIA_TYPE, NPY_MEDIA_TYPE, "/v1/embed"
+        decode: Callable[[bytes], Any] = decode_npy
+    elif kind == "http-json":
+        body = json.dumps({"images": [encode_png(i) for i in images]}).encode()
+        ctype, accept, path = "application/json", "application/json", "/v1/embed"
+        decode = json.loads
+    else:  # litserve-npy / litserve-png
+        field = {"npy": base64.b64encode(encode_npy(images)).decode()}
+        if kind == "litserve-png":
+            field = {"images": [encode_png(i) for i in images]}  # type: ignore[dict-item]
+        body, ctype, accept, path = (
+            json.dumps(field).encode(),
+            "application/json",
+            "application/json",
+            "/predict",
+        )
+        decode = json.loads
+
+    def call() -> Any:
+        return decode(loop.run_until_complete(conn.post(path, body, ctype, accept)))
+
+    def close() -> None:
+        if conn.writer is not None:
+            conn.writer.close()
+        loop.close()
+
+    return call, close
+
+
+def concurrent_http(
+    port: int, kind: str, image: np.ndarray, clients: int, seconds: float
+) -> tuple[list[float], float]:
+    """`clients` connections each sending single-image requests back to back; their latencies."""
+    body = encode_npy(image[None])
+    path, ctype = "/v1/embed", NPY_MEDIA_TYPE
+    if kind.startswith("litserve"):
+        body = json.dumps({"npy": base64.b64encode(body).decode()}).encode()
+        path, ctype = "/predict", "application/json"
+    latencies: list[float] = []
+
+    async def one(conn: RawHTTP, until: float) -> None:
+        while time.perf_counter() < until:
+            start = time.perf_counter()
+            await conn.post(path, body, ctype, NPY_MEDIA_TYPE)
+            latencies.append(time.perf_counter() - start)
+
+    async def run() -> None:
+        conns = [RawHTTP(port) for _ in range(clients)]
+        await asyncio.gather(*(one(c, time.perf_counter() + 0.5) for c in conns))  # warm-up
+        latencies.clear()
+        start = time.perf_counter()
+        await asyncio.gather(*(one(c, start + seconds) for c in conns))
+        elapsed.append(time.perf_counter() - start)
+        for c in conns:
+            if c.writer is not None:
+                c.writer.close()
+
+    elapsed: list[float] = []
+    asyncio.run(run())
+    return latencies, elapsed[0]
+
+
+def concurrent_zenoh(
+    session: Any, image: np.ndarray, clients: int, seconds: float
+) -> tuple[list[float], float]:
+    payload = encode_frames(image[None])
+    latencies: list[float] = []
+    lock = threading.Lock()
+
+    def one(until: float) -> None:
+        mine = []
+        while time.perf_counter() < until:
+            start = time.perf_counter()
+            zenoh_embed(session, payload)
+            mine.append(time.perf_counter() - start)
+        with lock:
+            latencies.extend(mine)
+
+    for span in (0.5, seconds):
+        latencies.clear()
+        start = time.perf_counter()
+        threads = [threading.Thread(target=one, args=(start + span,)) for _ in range(clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        elapsed = time.perf_counter() - start
+    return latencies, elapsed
+
+
+def zenoh_embed(session: Any, payload: bytes) -> np.ndarray:
+    (reply,) = list(session.get("bench/embed", payload=payload, timeout=30))
+    if reply.ok is None:
+        raise RuntimeError(reply.err.payload.to_bytes().decode())
+    return decode_frames(reply.ok.payload.to_bytes())[0]
+
+
+# ---------------------------------------------------------------- servers
+
+
+def wait_http(url: str, proc: subprocess.Popen[bytes], timeout: float = 90) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}")
+        try:
+            if httpx.get(url, timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"{url} not ready after {timeout} s")
+
+
+@contextmanager
+def subprocess_server(args: list[str], ready_url: str, env: dict[str, str]) -> Iterator[None]:
+    proc = subprocess.Popen(args, env={**os.environ, **env}, cwd=ROOT, start_new_session=True)
+    try:
+        wait_http(ready_url, proc)
+        yield
+    finally:
+        # The whole session: LitServe's API server and inference workers are its children.
+        os.killpg(proc.pid, signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=20)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+@contextmanager
+def dpn_serve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterator[tuple[int, Any]]:
+    """`dpn serve` with HTTP and Zenoh on free ports; yields (http port, client Zenoh session)."""
+    import zenoh
+
+    from metric.zenoh_config import zenoh_config
+
+    port, zport = free_port(), free_port()
+    args = [
+        sys.executable, "-m", "dpn", "serve", "--repo", str(repo), "--port", str(port),
+        "--goals-db", str(repo.parent / "goals.sqlite"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+        "--no-zenoh-scouting", "--namespace", "bench", "--log-level", "warning", "--precision", precision,
+        "--bf16-tolerance", "1",  # a random-init encoder's flat maps exceed the default (docs/benchmarks.md)
+        "--max-batch", str(max_batch), "--max-delay-ms", str(cfg.max_delay_ms),
+        "--torch-threads", str(cfg.threads), "--poll-interval-s", "0",
+    ]  # fmt: skip
+    with subprocess_server(args, f"http://127.0.0.1:{port}/readyz", {}):
+        session = zenoh.open(
+            zenoh_config("peer", connect=[f"tcp/127.0.0.1:{zport}"], multicast_scouting=False)
+        )
+        try:
+            deadline = time.monotonic() + 20
+            while not list(session.liveliness().get("bench/service/*", timeout=1)):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the service's Zenoh token did not appear")
+            yield port, session
+        finally:
+            session.close()
+
+
+@contextmanager
+def litserve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterator[int]:
+    port = free_port()
+    args = [
+        sys.executable, str(ROOT / "bench" / "serve_litserve.py"), str(version_path(repo, "bench", 1)),
+        str(port), precision, str(cfg.threads), str(max_batch),
+    ]  # fmt: skip
+    with subprocess_server(args, f"http://127.0.0.1:{port}/health", {"PYTHONPATH": str(ROOT)}):
+        yield port
+
+
+# ---------------------------------------------------------------- the benchmark
+
+
+def images_of(n: int, size: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+def ceiling_rows(repo: Path, cfg: Config) -> list[Row]:
+    encoder = load_version(version_path(repo, "bench", 1)).encoder
+    rows = []
+    for precision in cfg.precisions:
+        for batch in cfg.batch_sizes:
+            images = images_of(batch, cfg.image_size)
+
+            def forward(images: np.ndarray = images, bf16: bool = precision == "bf16") -> np.ndarray:
+                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    return encoder(torch.from_numpy(images)).float().numpy()
+
+            rows.append(measure("ceiling", precision, batch, forward, cfg.seconds))
+    return rows
+
+
+def bf16_error(repo: Path, cfg: Config) -> dict[str, float]:
+    """|bf16 - fp32| of embeddings (feature points in [-1, 1]) on random and structured images."""
+    from service.registry import bf16_probe_images  # the probe set the service checks at load
+
+    encoder = load_version(version_path(repo, "bench", 1)).encoder
+    images = np.concatenate([images_of(64, cfg.image_size, seed=1), bf16_probe_images(cfg.image_size, 64, 1)])
+    with torch.inference_mode():
+        fp32 = encoder(torch.from_numpy(images)).numpy()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            bf16 = encoder(torch.from_numpy(images)).float().numpy()
+    err = np.abs(bf16 - fp32)
+    return {
+        "max_abs": float(err.max()),
+        "mean_abs": float(err.mean()),
+        "p99_abs": float(np.percentile(err, 99)),
+    }
+
+
+def path_rows(port: int, session: Any, cfg: Config, precision: str, paths: list[str]) -> list[Row]:
+    rows = []
+    for batch in cfg.batch_sizes:
+        images = images_of(batch, cfg.image_size)
+        for path in paths:
+            if path == "zenoh":
+                payload = encode_frames(images)
+
+                def query(payload: bytes = payload) -> np.ndarray:
+                    return zenoh_embed(session, payload)
+
+                rows.append(measure(path, precision, batch, query, cfg.seconds))
+                continue
+            call, close = http_calls(port, path, images)
+            try:
+                rows.append(measure(path, precision, batch, call, cfg.seconds))
+            finally:
+                close()
+    return rows
+
+
+def machine() -> dict[str, Any]:
+    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in cpuinfo if ln.startswith("model name")), "?")
+    flags = next((ln for ln in cpuinfo if ln.startswith("flags")), "")
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "amx": "amx_bf16" in flags, "torch": torch.__version__,
+        "python": platform.python_version(), "load_avg_at_start": os.getloadavg(),
+    }  # fmt: skip
+
+
+def print_table(title: str, rows: list[Row]) -> None:
+    print(
+        f"\n{title}\n{'path':<14} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'ratio':>6}"
+    )
+    for r in rows:
+        ratio = f"{r.ratio:.2f}" if r.ratio is not None else ""
+        print(
+            f"{r.path:<14} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} {r.p99_ms:>8.2f} {ratio:>6}"
+        )
+
+
+def run(cfg: Config) -> dict[str, Any]:
+    torch.set_num_threads(cfg.threads)
+    info = machine()
+    with tempfile.TemporaryDirectory() as tmp:
+        repo = Path(tmp) / "models"
+        config = EncoderConfig(image_size=cfg.image_size, channels=(32, 32, 32, 32), strides=(2, 2, 1, 1))
+        torch.manual_seed(0)
+        save_version(repo, "bench", build_encoder(config), config, method="dpn")
+        rows = ceiling_rows(repo, cfg)
+        for precision in cfg.precisions:
+            with dpn_serve(repo, cfg, precision, max(64, max(cfg.batch_sizes))) as (port, session):
+                rows += path_rows(port, session, cfg, precision, ["http-json", "http-npy", "zenoh"])
+            if cfg.litserve:
+                with litserve(repo, cfg, precision, 1) as port:
+                    rows += path_rows(port, None, cfg, precision, ["litserve-png", "litserve-npy"])
+        ceiling = {(r.precision, r.batch): r.images_per_s for r in rows if r.path == "ceiling"}
+        for r in rows:
+            r.ratio = r.images_per_s / ceiling[(r.precision, r.batch)]
+        batching = batching_rows(repo, cfg)
+        error = bf16_error(repo, cfg)
+    print(f"machine: {info}")
+    print_table("paths (ratio = images/s over the in-process ceiling at the same batch and precision)", rows)
+    print_table(
+        f"dynamic batching, {cfg.clients} concurrent single-image clients (ratio = over 'off')", batching
+    )
+    print(f"\nbf16 autocast vs fp32 embeddings: {error}")
+    return {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+        "machine": info, "rows": [asdict(r) for r in rows], "batching": [asdict(r) for r in batching],
+        "bf16_error": error,
+    }  # fmt: skip
+
+
+def batching_rows(repo: Path, cfg: Config) -> list[Row]:
+    image = images_of(1, cfg.image_size)[0]
+    rows: list[Row] = []
+    for precision in cfg.precisions:
+        for label, max_batch in (("off", 1), ("on", 64)):
+            with dpn_serve(repo, cfg, precision, max_batch) as (port, session):
+                for path in ("http-npy", "zenoh"):
+                    if path == "zenoh":
+                        lat, elapsed = concurrent_zenoh(session, image, cfg.clients, cfg.seconds)
+                    else:
+                        lat, elapsed = concurrent_http(port, path, image, cfg.clients, cfg.seconds)
+                    rows.append(summarize(f"{path} {label}", precision, 1, lat, elapsed))
+        for label, max_batch in (("off", 1), ("on", 16)):
+            if not cfg.litserve:
+                break
+            with litserve(repo, cfg, precision, max_batch) as port:
+                lat, elapsed = concurrent_http(port, "litserve-npy", image, cfg.clients, cfg.seconds)
+                rows.append(summarize(f"litserve {label}", precision, 1, lat, elapsed))
+    for r in rows:
+        off = next(o for o in rows if o.precision == r.precision and o.path == r.path.replace(" on", " off"))
+        r.ratio = r.images_per_s / off.images_per_s
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = tyro.cli(Config, args=argv, prog="bench/serve.py")
+    results = run(cfg)
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    cfg.out.write_text(json.dumps(results, indent=2))
+    print(f"\nwrote {cfg.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""Hot-swap under load: 8 clients (HTTP npy, HTTP JSON, Zenoh) while 20 activations and rollbacks run.
+
+Promise: no request fails because of a swap, and each reply names a version that was active at some
+moment of its request, and holds exactly that version's rewards (so the label cannot lie).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from service_helpers import (
+    MODEL,
+    direct_embeddings,
+    free_port,
+    images,
+    make_repo,
+    running,
+    settings_for,
+    zenoh_peer,
+)
+
+from metric.reward import distance, reward_from_distance
+from metric.wire import (
+    NPY_MEDIA_TYPE,
+    decode_attachment,
+    decode_frames,
+    decode_npy,
+    encode_attachment,
+    encode_frames,
+    encode_npy,
+    encode_png,
+)
+
+CLIENTS = 8
+SWAPS = 20
+
+
+def possible_versions(activations: list[tuple[float, float, int]], start: float, end: float) -> set[int]:
+    """Versions that may have been active during [start, end], given (call start, call end, version)."""
+    possible = set()
+    for i, (a_start, _, version) in enumerate(activations):
+        replaced_before = i + 1 < len(activations) and activations[i + 1][1] < start
+        if a_start <= end and not replaced_before:
+            possible.add(version)
+    return possible
+
+
+def test_swaps_under_load_fail_no_request_and_label_every_reply(tmp_path: Path) -> None:
+    repo = make_repo(tmp_path, versions=3)
+    zport = free_port()
+    settings = settings_for(
+        repo, keep_versions=2, max_delay_ms=1.0, zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"]
+    )
+    obs, goal = images(2, seed=30), images(1, seed=31)[0]
+    want = {}
+    for v in (1, 2, 3):
+        emb = direct_embeddings(repo, v, np.concatenate([obs, goal[None]]))
+        want[v] = reward_from_distance(
+            distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))
+        ).numpy()
+
+    with running(settings) as server:
+        with server.client() as admin:
+            assert admin.put("/v1/goals/target", json={"image": encode_png(goal)}).status_code == 200
+        activations: list[tuple[float, float, int]] = [(-1.0, -1.0, 3)]
+        replies: list[tuple[float, float, int, np.ndarray]] = []
+        failures: list[str] = []
+        stop = threading.Event()
+        lock = threading.Lock()
+
+        def record(start: float, version: int, rewards: np.ndarray) -> None:
+            with lock:
+                replies.append((start, time.monotonic(), version, rewards))
+
+        def http_client(json_body: bool) -> None:
+            with server.client() as client:
+                while not stop.is_set():
+                    start = time.monotonic()
+                    if json_body:
+                        r = client.post(
+                            "/v1/reward", json={"images": [encode_png(x) for x in obs], "goal_id": "target"}
+                        )
+                    else:
+                        r = client.post(
+                            "/v1/reward",
+                            content=encode_npy(np.concatenate([obs, goal[None]])),
+                            params={"goal_in_batch": "true"},
+                            headers={"Content-Type": NPY_MEDIA_TYPE, "Accept": NPY_MEDIA_TYPE},
+                        )
+                    if r.status_code != 200:
+                        failures.append(f"http {r.status_code} {r.text[:200]}")
+                        continue
+                    rewards = np.array(r.json()["rewards"]) if json_body else decode_npy(r.content)[:, 0]
+                    record(start, int(r.headers["X-Model-Version"]), rewards)
+
+        def zenoh_client() -> None:
+            session = zenoh_peer(f"tcp/127.0.0.1:{zport}")
+            try:
+                payload = encode_frames(obs, goal)
+                while not stop.is_set():
+                    start = time.monotonic()
+                    got = list(
+                        session.get(
+                            "dpn/reward", payload=payload, attachment=encode_attachment({}), timeout=20
+                        )
+                    )
+                    if len(got) != 1 or got[0].ok is None:
+                        failures.append(f"zenoh {[g.err.payload.to_bytes() if g.err else None for g in got]}")
+                        continue
+                    sample = got[0].ok
+                    meta = decode_attachment(sample.attachment.to_bytes())
+                    record(start, int(meta["version"]), np.array(decode_frames(sample.payload.to_bytes())[0]))
+            finally:
+                session.close()
+
+        kinds = [lambda: http_client(False), lambda: http_client(True), zenoh_client]
+        threads = [threading.Thread(target=kinds[i % 3]) for i in range(CLIENTS)]
+        for t in threads:
+            t.start()
+        try:
+            time.sleep(0.5)  # every client is in its loop (Zenoh routes are up) before the first swap
+            with server.client() as admin:
+                for i in range(SWAPS):
+                    version = (1, 2, 3)[i % 3]  # forward and back: every third one reloads from disk
+                    start = time.monotonic()
+                    r = admin.post(
+                        f"/v1/models/{MODEL}/activate", json={"version": version}, headers=server.admin()
+                    )
+                    assert r.status_code == 200, r.text
+                    activations.append((start, time.monotonic(), version))
+                    time.sleep(0.05)
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(timeout=30)
+
+    assert not failures, failures[:5]
+    assert len(replies) >= 4 * CLIENTS, (
+        f"only {len(replies)} replies: the load was too light to mean anything"
+    )
+    seen = {version for _, _, version, _ in replies}
+    assert len(seen) >= 2, f"every reply came from {seen}: no swap happened under load"
+    for start, end, version, rewards in replies:
+        assert version in possible_versions(activations, start, end), (start, end, version, activations)
+        np.testing.assert_allclose(rewards, want[version], rtol=1e-4, atol=1e-5)
