@@ -1,0 +1,193 @@
+"""`dpn eval-metric`: the Spearman columns mean what they say, the CLI writes its files, bad input exits 2."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from metric.checkpoint import WEIGHTS, save_version
+from metric.encoder import EncoderConfig, build_encoder
+from metric.reward import distance
+from sim import collect
+from sim.dataset import Dataset
+from trainer import eval_plots
+from trainer.evaluate import (
+    EvalFrames,
+    MetricModel,
+    eval_frames,
+    main,
+    metric_distance_fn,
+    sample_pair_sets,
+    spearman_scores,
+    spearman_table,
+    true_distance_fn,
+)
+
+SIZE = 32
+CONV = EncoderConfig(image_size=SIZE, channels=(8, 8), strides=(2, 1))
+PIXEL = EncoderConfig(kind="pixel", image_size=SIZE)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("eval") / "reacher"
+    assert collect.main(["--env", "reacher", "--episodes", "40", "--size", str(SIZE), "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def held_out(data: Path) -> tuple[dict[str, np.ndarray], np.ndarray, EvalFrames]:
+    dataset = Dataset.open(data)
+    episodes = dataset.load()
+    _, val = dataset.split(0.25, 0)
+    return episodes, val, eval_frames(episodes, val)
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    repo = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    save_version(repo, "pixel", build_encoder(PIXEL), PIXEL, method="pixel", reward_reduction="mean")
+    save_version(repo, "conv", build_encoder(CONV), CONV, method="dpn", steps_trained=12)
+    save_version(repo, "conv", build_encoder(CONV), CONV, method="dpn", steps_trained=30)
+    small = EncoderConfig(image_size=16, channels=(4,), strides=(1,))
+    save_version(repo, "small", build_encoder(small), small, method="vae")
+    return repo
+
+
+def test_true_distance_as_metric_ranks_perfectly_and_noise_ranks_nothing(held_out: tuple) -> None:
+    _, _, frames = held_out
+    sets = sample_pair_sets(frames, 2000, 5, np.random.default_rng(0))
+    truth = true_distance_fn(frames)
+    perfect = spearman_scores(truth, truth, len(frames.images), sets)
+    assert perfect["pairs"] == pytest.approx(1.0) and perfect["local"] == pytest.approx(1.0)
+    assert perfect["goals"] == pytest.approx(1.0) and perfect["goals_std"] == pytest.approx(0.0, abs=1e-12)
+    # A monotone transform of the truth ranks the same: Spearman is about order only.
+    squared = spearman_scores(lambda a, b: truth(a, b) ** 2 + 3.0, truth, len(frames.images), sets)
+    assert squared["pairs"] == pytest.approx(1.0)
+    noise_rng = np.random.default_rng(1)
+    noise = spearman_scores(lambda a, b: noise_rng.random(len(a)), truth, len(frames.images), sets)
+    assert abs(noise["pairs"]) < 0.1 and abs(noise["goals"]) < 0.15 and abs(noise["local"]) < 0.1
+    # Reversed ranks give -1: the sign is not folded away.
+    reverse = spearman_scores(lambda a, b: -truth(a, b), truth, len(frames.images), sets)
+    assert reverse["pairs"] == pytest.approx(-1.0)
+
+
+def test_pair_sets_are_what_the_columns_claim(held_out: tuple) -> None:
+    _, _, frames = held_out
+    sets = sample_pair_sets(frames, 500, 4, np.random.default_rng(3))
+    a, b = sets.pairs
+    assert (a != b).all()
+    first, second = sets.local
+    assert (frames.episode[first] == frames.episode[second]).all()
+    assert set(np.unique(frames.step[second] - frames.step[first])) <= {1, 2, 3}
+    assert len(set(sets.goals.tolist())) == 4
+
+
+def test_encoder_distance_is_the_reward_distance(held_out: tuple) -> None:
+    episodes, val, frames = held_out
+    model = MetricModel(build_encoder(PIXEL), 0.85, "mean")
+    dist = metric_distance_fn(model, frames.images, batch_size=7)  # batches that don't divide N
+    a, b = np.array([0, 5, 9]), np.array([3, 3, 20])
+    x = torch.from_numpy(frames.images).float() / 255.0
+    expected = distance(x[a].flatten(1), x[b].flatten(1), 0.85, "mean").numpy()
+    np.testing.assert_allclose(dist(a, b), expected, rtol=1e-5)
+    table = spearman_table({"pixel": model}, episodes, val, n_pairs=300, n_goals=2)
+    assert set(table["pixel"]) == {"pairs", "goals", "goals_std", "local"}
+    assert 0.0 < table["pixel"]["local"] <= 1.0
+
+
+def test_sorted_frame_trajectories_approach_the_goal(held_out: tuple) -> None:
+    episodes, val, _ = held_out
+    trajs = eval_plots.sorted_frame_trajectories(episodes, val, 2, 10, np.random.default_rng(0))
+    for t in trajs:
+        assert len(t.images) == len(t.true_distance) == 11
+        assert (np.diff(t.true_distance) <= 1e-9).all() and t.true_distance[-1] == 0.0
+        np.testing.assert_array_equal(t.images[-1], t.goal_image)
+
+
+def test_reacher_rollouts_reach_the_goal_frame(data: Path, held_out: tuple) -> None:
+    episodes, val, _ = held_out
+    meta = Dataset.open(data).manifest
+    (t,) = eval_plots.approach_trajectories(meta, episodes, val, 1, 25, np.random.default_rng(0))
+    assert t.source == "reacher rollout"
+    assert t.true_distance[-1] < 0.1 * t.true_distance[0]
+    # The final rendered frame is (nearly) the held-out goal frame: same env, same block.
+    assert np.abs(t.images[-1].astype(int) - t.goal_image.astype(int)).mean() < 2.0
+
+
+def test_cli_writes_table_json_and_plot(
+    data: Path, repo: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    out = tmp_path / "eval"
+    argv = [
+        "--repo",
+        str(repo),
+        "--names",
+        f"conv:1,pixel:1,{repo / 'conv' / '2'}",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+    ]
+    assert (
+        main([*argv, "--pairs", "300", "--goals", "2", "--trajectories", "2", "--val-fraction", "0.25"]) == 0
+    )
+    printed = capsys.readouterr().out
+    table = (out / "metric_table.md").read_text()
+    assert "| dpn | conv:1 | 16 | 12 |" in table and "| dpn | conv:2 | 16 | 30 |" in table
+    assert "| pixel | pixel:1 |" in table and "control" in table and "control" in printed
+    assert "Mean ± std over the models of each method" in table and "| dpn | 2 |" in table
+    report = json.loads((out / "metrics.json").read_text())
+    assert [r["method"] for r in report["rows"]] == ["dpn", "pixel", "dpn", "control"]
+    dpn_rows = [r["spearman"]["pairs"] for r in report["rows"] if r["method"] == "dpn"]
+    assert report["by_method"]["dpn"]["pairs"]["mean"] == pytest.approx(np.mean(dpn_rows))
+    for row in report["rows"]:
+        assert set(row["spearman"]) == {"pairs", "goals", "goals_std", "local"}
+    assert report["split"]["val_fraction"] == 0.25
+    assert len(report["trajectories"]["true_distance"]) == 2
+    assert (out / "metric_along_trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--names", "nope"], "no model 'nope'"),
+        (["--names", "elsewhere/nope"], "no model 'nope' in elsewhere"),
+        (["--names", "conv:9"], "has no version 9"),
+        (["--names", "conv:x"], "positive integer"),
+        (["--names", ","], "at least one model"),
+        (["--names", "small"], "takes 16px frames"),
+        (["--names", "conv", "--pairs", "0"], "--pairs must be >= 1"),
+        (["--names", "conv", "--val-fraction", "1.5"], "--val-fraction"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_problem(
+    data: Path, repo: Path, tmp_path: Path, capsys: pytest.CaptureFixture, args: list[str], message: str
+) -> None:
+    code = main(["--repo", str(repo), "--data", str(data), "--out", str(tmp_path), *args])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_missing_repo_data_and_corrupt_version_exit_2(
+    data: Path, repo: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["--repo", str(tmp_path / "absent"), "--names", "conv", "--data", str(data)]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert main(["--repo", str(repo), "--names", "conv", "--data", str(tmp_path / "nodata")]) == 2
+    assert "--data" in capsys.readouterr().err
+    assert main(["--repo", str(repo), "--names", "conv"]) == 2
+    assert "--data: required" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    save_version(broken, "conv", build_encoder(CONV), CONV, method="dpn")
+    weights = broken / "conv" / "1" / WEIGHTS
+    weights.write_bytes(weights.read_bytes()[:-10])
+    assert main(["--repo", str(broken), "--names", "conv", "--data", str(data)]) == 2
+    err = capsys.readouterr().err
+    assert "conv/1 cannot be loaded" in err and "sha256" in err

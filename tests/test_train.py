@@ -1,0 +1,178 @@
+"""`dpn train` end to end: export, resume, bad input, and the regression test that DPN learns at all."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import sim.collect
+from dpn.cli import main as dpn_main
+from metric.checkpoint import list_versions, load_version, version_path
+from metric.encoder import build_encoder
+from trainer.train import STATE_JSON, STATE_TENSORS, main
+
+FAST = [
+    "--preset",
+    "tiny",
+    "--val-every",
+    "10",
+    "--log-every",
+    "5",
+    "--save-every",
+    "10",
+    "--val-segments",
+    "32",
+]
+
+
+@pytest.fixture(scope="module")
+def reacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "reacher"
+    assert sim.collect.main(["--env", "reacher", "--episodes", "40", "--size", "32", "--out", str(out)]) == 0
+    return out
+
+
+def run(data: Path, tmp: Path, *extra: str) -> list[str]:
+    return [
+        "--data",
+        str(data),
+        "--repo",
+        str(tmp / "models"),
+        "--name",
+        "reach",
+        "--out",
+        str(tmp / "run"),
+        *FAST,
+        *extra,
+    ]
+
+
+def final_encoder(run_dir: Path, manifest_arch: dict) -> torch.nn.Module:
+    """The trained encoder as it was in memory at the end, rebuilt from the training state."""
+    from metric.encoder import EncoderConfig
+
+    encoder = build_encoder(EncoderConfig.from_dict(manifest_arch))
+    tensors = load_file(str(run_dir / STATE_TENSORS))
+    encoder.load_state_dict(
+        {k[len("model.encoder.") :]: v for k, v in tensors.items() if k.startswith("model.encoder.")}
+    )
+    return encoder.eval()
+
+
+def test_train_exports_a_loadable_version(reacher: Path, tmp_path: Path) -> None:
+    assert main(run(reacher, tmp_path, "--steps", "20")) == 0
+    assert list_versions(tmp_path / "models", "reach") == [1]
+    loaded = load_version(version_path(tmp_path / "models", "reach", 1))
+    manifest = loaded.manifest
+    assert manifest.method == "dpn" and manifest.steps_trained == 20
+    assert manifest.dataset_fingerprint and manifest.huber_delta == 0.85
+    assert manifest.training_config["preset"] == "tiny"
+    assert "action_mse_d0_over_floor" in manifest.validation_metrics
+    frames = torch.randint(0, 256, (6, 32, 32, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(
+            loaded.encoder(frames), final_encoder(tmp_path / "run", manifest.architecture)(frames)
+        )
+    with open(tmp_path / "run" / "val.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows] == [10, 20]
+    assert {"action_mse_d0_over_floor", "kl", "plan_before", "plan_after"} <= set(rows[0])
+    with open(tmp_path / "run" / "train.csv") as fh:
+        assert "alpha_0" in next(csv.DictReader(fh))
+    assert any((tmp_path / "run" / "tb").iterdir())
+    # A second export is the next version, never an overwrite.
+    assert main(run(reacher, tmp_path / "again", "--steps", "1", "--repo", str(tmp_path / "models"))) == 0
+    assert list_versions(tmp_path / "models", "reach") == [1, 2]
+
+
+def test_resume_continues_exactly(reacher: Path, tmp_path: Path) -> None:
+    posterior = ["--plan-init", "posterior", "--seed", "3"]  # uses the torch RNG too
+    assert main(run(reacher, tmp_path / "straight", "--steps", "20", *posterior)) == 0
+    assert main(run(reacher, tmp_path / "split", "--steps", "10", *posterior)) == 0
+    assert main(run(reacher, tmp_path / "split", "--steps", "20", "--resume", *posterior)) == 0
+    assert json.loads((tmp_path / "split" / "run" / STATE_JSON).read_text())["step"] == 20
+    assert load_version(version_path(tmp_path / "split" / "models", "reach", 2)).manifest.steps_trained == 20
+    a = load_file(str(tmp_path / "straight" / "run" / STATE_TENSORS))
+    b = load_file(str(tmp_path / "split" / "run" / STATE_TENSORS))
+    for key in a:
+        if key.startswith(("model.", "optim.")):
+            assert torch.equal(a[key], b[key]), key
+    with open(tmp_path / "split" / "run" / "val.csv") as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [10, 20]
+
+
+def test_resume_refuses_changed_options(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(run(reacher, tmp_path, "--steps", "2")) == 0
+    capsys.readouterr()
+    assert main(run(reacher, tmp_path, "--steps", "4", "--resume", "--lr", "0.1")) == 2
+    assert "lr" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["--data", "/nonexistent/data"], "--data"),
+        (["--method", "nope"], "--method"),
+        (["--steps", "0"], "--steps"),
+        (["--preset", "huge"], "--preset"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], field: str
+) -> None:
+    argv = ["--data", str(reacher), "--repo", str(tmp_path / "m"), "--out", str(tmp_path / "r"), *args]
+    assert dpn_main(["train", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and field in err and "Traceback" not in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_resume_without_state_is_a_usage_error(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(run(reacher, tmp_path, "--steps", "2", "--resume")) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Fails if DPN collapses to predicting the mean action again (seed 0, 600 steps; ~45 s on one core).
+
+    The mean over action dims must fall below 0.8 of the floor: a collapsed run sits at ~1.0 in
+    every dim. At this budget the shoulder is learned (~0.2) and the elbow not yet (~1.0).
+    """
+    torch.set_num_threads(1)
+    data = tmp_path_factory.mktemp("learn") / "reacher"
+    assert (
+        sim.collect.main(["--env", "reacher", "--episodes", "200", "--size", "32", "--out", str(data)]) == 0
+    )
+    tmp = data.parent
+    # CPU time, not wall time: the budget is the work done, which other load on the machine does not change.
+    started = time.process_time()
+    argv = [
+        "--data",
+        str(data),
+        "--preset",
+        "tiny",
+        "--seed",
+        "0",
+        "--repo",
+        str(tmp / "m"),
+        "--out",
+        str(tmp / "r"),
+    ]
+    assert main(argv) == 0
+    cpu_seconds = time.process_time() - started
+    metrics = load_version(version_path(tmp / "m", "dpn", 1)).manifest.validation_metrics
+    ratios = np.array([metrics["action_mse_d0_over_floor"], metrics["action_mse_d1_over_floor"]])
+    assert ratios.mean() < 0.8, ratios
+    assert cpu_seconds < 90, cpu_seconds

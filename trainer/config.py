@@ -1,0 +1,159 @@
+"""`dpn train` configuration: one dataclass, three presets, every field overridable from the CLI.
+
+`--preset` picks the defaults (`paper`, `cpu`, `tiny`); any other flag then overrides one field of
+that preset, e.g. `dpn train --preset cpu --n-plan-steps 10 --encoder.channels 16 16 16 16`.
+`docs/method.md` says which numbers come from the paper and which from our measurements.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from metric.encoder import EncoderConfig
+
+PlanInit = Literal["posterior", "prior", "zero"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Train a goal metric on a random-interaction dataset and export its encoder to the model repository."""
+
+    data: Path | None = None
+    """Dataset folder written by `dpn collect` (required)."""
+    method: str = "dpn"
+    """Which metric to learn: dpn, inverse, vae or pixel."""
+    preset: str = "cpu"
+    """Defaults to start from: paper (the paper's numbers), cpu (our measured winner), tiny (tests)."""
+    steps: int = 6000
+    """Total optimiser steps (with --resume: the total to reach, counting the steps already done)."""
+    repo: Path = Path("models")
+    """Model repository the trained encoder is exported to."""
+    name: str | None = None
+    """Model name in the repository (default: the method's name)."""
+    out: Path | None = None
+    """Run folder for logs and the training state (default: runs/<name>)."""
+    seed: int = 0
+    """Seeds the initial weights, the segment sampling and the train/validation split."""
+    resume: bool = False
+    """Continue from the training state in the run folder."""
+    device: str = "auto"
+    """auto (CUDA when available, else CPU), cpu or cuda."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """Encoder architecture (image_size always follows the dataset)."""
+    horizon: int = 1
+    """Actions per training segment T (the segment is o_t, a_t..a_{t+T-1}, o_{t+T})."""
+    batch_size: int = 32
+    """Segments per optimiser step."""
+    lr: float = 1e-3
+    """Adam learning rate (the paper: 5e-4)."""
+    grad_clip: float = 0.0
+    """Clip the global gradient norm of the outer update (0: off)."""
+
+    hidden: int = 128
+    """Hidden units of the latent dynamics g (the paper: 128)."""
+    small_hidden: int = 16
+    """Hidden units of the inference net q(z|a) and the action decoder h (the paper: 16)."""
+    mlp_activation: Literal["relu", "silu", "tanh"] = "relu"
+    """Nonlinearity of the MLPs g, q and h."""
+    residual_dynamics: bool = False
+    """g predicts x_{t+1} - x_t instead of x_{t+1} (the paper: False)."""
+    dynamics_init_scale: float = 0.1
+    """With residual_dynamics: scale of g's last-layer init, so g starts close to x_hat = x."""
+    latent_action_dim: int = 2
+    """Size of the latent action z per step."""
+    beta: float = 0.5
+    """Weight of KL(q(z|a) || N(0, I)) (the paper: 0.5)."""
+    decoder_std: float = 1.0
+    """Fixed std of the Gaussian action decoder (the paper: 1; below sqrt(Var(a)/beta) q can smuggle the action)."""
+    log_std_min: float = -5.0
+    """Lower clamp on q's log-std (as the authors' code does)."""
+    log_std_max: float = 2.0
+    """Upper clamp on q's log-std."""
+    n_plan_steps: int = 20
+    """Gradient-descent steps of the planner n_p (the paper: 20)."""
+    alpha_init: float = 0.25
+    """Initial learned step size alpha_i of every planner step (the paper: 0.05)."""
+    planner_grad_clip: float = 25.0
+    """Clip each segment's planner gradient dL_plan/dz' to this L2 norm (0: off; the paper: off)."""
+    plan_init: PlanInit = "zero"
+    """Planner start z'^(0): posterior (z ~ q(z|a), the paper), prior (z ~ N(0, I)) or zero."""
+    join_state: bool = False
+    """g also sees the joint state at the segment's start (as the authors' code joins it to the latent)."""
+    state_dim: int = 0
+    """Size of that joint state (set from the dataset when join_state is on)."""
+    huber_delta: float = 0.85
+    """Huber delta of the planning loss and of the served reward (the paper: 0.85)."""
+
+    vae_beta: float = 1.0
+    """VAE baseline: weight of its KL term."""
+    inverse_forward_weight: float = 0.1
+    """Inverse-model baseline: weight of the forward-consistency loss (Pathak et al.)."""
+
+    val_fraction: float = 0.1
+    """Fraction of episodes held out for validation."""
+    val_every: int = 500
+    """Validate every this many steps (and at the end)."""
+    val_segments: int = 512
+    """Fixed held-out segments each validation evaluates."""
+    log_every: int = 50
+    """Write training scalars every this many steps."""
+    save_every: int = 1000
+    """Write the training state every this many steps (and at the end)."""
+    floor_warn_fraction: float = 0.5
+    """Warn when, past this fraction of the steps, validation action MSE is above 0.9 x the mean-action floor."""
+
+
+_PAPER = TrainConfig(
+    preset="paper",
+    steps=20000,
+    encoder=EncoderConfig(
+        channels=(64, 64, 64, 64),
+        strides=(1, 1, 1, 1),
+        norm="none",
+        activation="relu",
+        sharpness=1.0,
+    ),
+    horizon=5,
+    lr=5e-4,
+    beta=0.5,
+    decoder_std=1.0,
+    n_plan_steps=20,
+    alpha_init=0.05,
+    planner_grad_clip=0.0,
+    plan_init="posterior",
+)
+
+_CPU = TrainConfig(
+    preset="cpu",
+    steps=6000,
+    encoder=EncoderConfig(
+        channels=(32, 32, 32, 32), strides=(2, 2, 1, 1), norm="layer", activation="silu", sharpness=10.0
+    ),
+    horizon=1,
+    batch_size=32,
+    lr=1e-3,
+    n_plan_steps=20,
+    alpha_init=0.25,
+    planner_grad_clip=25.0,
+    plan_init="zero",
+)
+
+_TINY = dataclasses.replace(
+    _CPU,
+    preset="tiny",
+    steps=600,
+    residual_dynamics=True,
+    val_every=200,
+    val_segments=128,
+    log_every=20,
+    save_every=200,
+)
+
+PRESETS: dict[str, TrainConfig] = {"paper": _PAPER, "cpu": _CPU, "tiny": _TINY}
+METHOD_NAMES = ("dpn", "inverse", "vae", "pixel")

@@ -1,0 +1,419 @@
+"""`dpn eval-metric`: does a model's latent distance rank states the way true distance does?
+
+On the held-out episodes of a dataset, for every model (loaded from the model repository with
+`metric.checkpoint.load_version` alone) and an untrained control encoder, this measures the
+Spearman rank correlation between the metric distance `metric.reward.distance` and the true
+distance (Euclidean between the dataset's `true_pos` points, averaged over points):
+
+    pairs   random pairs of held-out frames
+    goals   every held-out frame to each of a few fixed goal frames (mean of per-goal correlations)
+    local   frames 1-3 steps apart in one episode (what an RL reward needs)
+
+and plots the normalised distance to the goal along trajectories that approach it
+(see `trainer.eval_plots`). Writes metric_table.md, metrics.json and metric_along_trajectory.png.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+import tyro
+from scipy.stats import spearmanr
+from torch import nn
+
+from metric.checkpoint import (
+    MANIFEST,
+    CheckpointError,
+    LoadedModel,
+    list_models,
+    list_versions,
+    load_version,
+    version_path,
+)
+from metric.encoder import EncoderConfig, build_encoder, check_images
+from metric.reward import HUBER_DELTA, Reduction, distance
+from sim.dataset import Dataset, DatasetError
+from trainer import eval_plots
+
+DistanceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""Distances between frames given by two equal-length arrays of frame indices."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Rank-correlate goal metrics from the model repository with true distance on held-out episodes."""
+
+    names: str = ""
+    """Comma-separated models: NAME (latest version in --repo), NAME:VERSION, or a model/version folder path."""
+    data: Path | None = None
+    """Dataset folder; its held-out (validation) episodes are evaluated (required)."""
+    repo: Path = Path("models")
+    """Model repository."""
+    out: Path = Path("runs/eval")
+    """Folder for metric_table.md, metrics.json and metric_along_trajectory.png."""
+    goals: int = 5
+    """Fixed goal frames for the goals column (Spearman averaged over them)."""
+    pairs: int = 2000
+    """Random frame pairs for the pairs column, and local pairs for the local column."""
+    control: bool = True
+    """Add the control row: an untrained encoder of the first learned model's architecture."""
+    val_fraction: float | None = None
+    """Held-out fraction of Dataset.split (default: the first model's training config, else 0.1)."""
+    split_seed: int | None = None
+    """Seed of Dataset.split (default: the first model's training seed, else 0)."""
+    seed: int = 0
+    """Seeds the pairs, the goals, the trajectories and the control encoder's weights."""
+    trajectories: int = 4
+    """Trajectories approaching a goal for the plot."""
+    trajectory_steps: int = 20
+    """Steps per approaching trajectory."""
+    batch_size: int = 256
+    """Frames per encoder forward pass."""
+    device: str = "cpu"
+    """Torch device for the encoders."""
+
+
+class EvalError(Exception):
+    """Bad input to eval-metric; the message names the argument or file."""
+
+
+class MetricModel(NamedTuple):
+    """An encoder and how its reward reduces latent differences: all a distance needs."""
+
+    encoder: nn.Module
+    huber_delta: float = HUBER_DELTA
+    reward_reduction: Reduction = "sum"
+
+    @classmethod
+    def from_loaded(cls, loaded: LoadedModel) -> MetricModel:
+        m = loaded.manifest
+        return cls(loaded.encoder, m.huber_delta, m.reward_reduction)
+
+
+class EvalFrames(NamedTuple):
+    """All frames of the held-out episodes, flattened episode-major: frame i = (episode[i], step[i])."""
+
+    images: np.ndarray  # uint8 [N,S,S,3]
+    true_pos: np.ndarray  # float32 [N,K,2]
+    episode: np.ndarray  # int [N], dataset episode index
+    step: np.ndarray  # int [N]
+    frames_per_episode: int
+
+
+class PairSets(NamedTuple):
+    """Frame indices every metric is scored on, drawn once so that all rows see the same pairs."""
+
+    pairs: tuple[np.ndarray, np.ndarray]
+    goals: np.ndarray  # [G]
+    local: tuple[np.ndarray, np.ndarray]
+
+
+def eval_frames(episodes: Mapping[str, np.ndarray], indices: np.ndarray) -> EvalFrames:
+    images = episodes["images"][indices]
+    e, t1 = images.shape[:2]
+    return EvalFrames(
+        images=images.reshape(e * t1, *images.shape[2:]),
+        true_pos=episodes["true_pos"][indices].reshape(e * t1, *episodes["true_pos"].shape[2:]),
+        episode=np.repeat(np.asarray(indices), t1),
+        step=np.tile(np.arange(t1), e),
+        frames_per_episode=t1,
+    )
+
+
+def sample_pair_sets(frames: EvalFrames, n_pairs: int, n_goals: int, rng: np.random.Generator) -> PairSets:
+    n, t1 = len(frames.images), frames.frames_per_episode
+    if n < 2 or t1 < 2:
+        raise EvalError(f"held-out set too small: {n} frames, {t1} per episode")
+    # One stream per set: asking for more goals leaves the pairs as they were.
+    pair_rng, goal_rng, local_rng = rng.spawn(3)
+    a = pair_rng.integers(n, size=n_pairs)
+    b = (a + pair_rng.integers(1, n, size=n_pairs)) % n  # never a frame with itself
+    goals = goal_rng.choice(n, size=min(n_goals, n), replace=False)
+    gap = local_rng.integers(1, min(3, t1 - 1) + 1, size=n_pairs)
+    episode = local_rng.integers(n // t1, size=n_pairs)
+    start = local_rng.integers(0, t1 - gap)
+    first = episode * t1 + start
+    return PairSets((a, b), goals, (first, first + gap))
+
+
+def true_distance(pos_a: np.ndarray, pos_b: np.ndarray) -> np.ndarray:
+    """Euclidean distance between corresponding true points [..., K, 2], averaged over the K points."""
+    return np.linalg.norm(pos_a - pos_b, axis=-1).mean(axis=-1)
+
+
+def true_distance_fn(frames: EvalFrames) -> DistanceFn:
+    return lambda a, b: true_distance(frames.true_pos[a], frames.true_pos[b])
+
+
+@torch.no_grad()
+def embed(encoder: nn.Module, images: np.ndarray, batch_size: int = 256, device: str = "cpu") -> torch.Tensor:
+    """Embeddings [N, D] on the CPU of uint8 frames [N, S, S, 3], in batches."""
+    encoder.eval().to(device)
+    out = [
+        encoder(torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).to(device)).float().cpu()
+        for i in range(0, len(images), batch_size)
+    ]
+    return torch.cat(out)
+
+
+def metric_distance_fn(
+    model: MetricModel, images: np.ndarray, batch_size: int = 256, device: str = "cpu"
+) -> DistanceFn:
+    emb = embed(model.encoder, images, batch_size, device)
+
+    def dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        ia, ib = torch.from_numpy(np.asarray(a)), torch.from_numpy(np.asarray(b))
+        return distance(emb[ia], emb[ib], model.huber_delta, model.reward_reduction).numpy()
+
+    return dist
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rho; NaN when either side is constant (a collapsed metric ranks nothing)."""
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return math.nan
+    return float(spearmanr(x, y).statistic)
+
+
+def spearman_scores(metric: DistanceFn, truth: DistanceFn, n_frames: int, sets: PairSets) -> dict[str, float]:
+    """The three Spearman columns (and the spread over goals) of one metric."""
+    per_goal = []
+    everyone = np.arange(n_frames)
+    for g in sets.goals:
+        others = everyone[everyone != g]
+        goal = np.full_like(others, g)
+        per_goal.append(spearman(metric(others, goal), truth(others, goal)))
+    return {
+        "pairs": spearman(metric(*sets.pairs), truth(*sets.pairs)),
+        "goals": float(np.mean(per_goal)),
+        "goals_std": float(np.std(per_goal)),
+        "local": spearman(metric(*sets.local), truth(*sets.local)),
+    }
+
+
+def spearman_table(
+    models: Mapping[str, MetricModel],
+    episodes: Mapping[str, np.ndarray],
+    indices: np.ndarray,
+    n_pairs: int = 2000,
+    n_goals: int = 5,
+    seed: int = 0,
+    batch_size: int = 256,
+    device: str = "cpu",
+) -> dict[str, dict[str, float]]:
+    """Spearman scores of every model on the frames of episodes `indices`, all on the same pairs."""
+    frames = eval_frames(episodes, indices)
+    sets = sample_pair_sets(frames, n_pairs, n_goals, np.random.default_rng(seed))
+    truth = true_distance_fn(frames)
+    return {
+        label: spearman_scores(
+            metric_distance_fn(m, frames.images, batch_size, device), truth, len(frames.images), sets
+        )
+        for label, m in models.items()
+    }
+
+
+def control_model(config: EncoderConfig, seed: int, huber_delta: float = HUBER_DELTA) -> MetricModel:
+    """An untrained encoder of `config`'s architecture with seeded random weights."""
+    generator_state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    encoder = build_encoder(config).eval()
+    torch.random.set_rng_state(generator_state)
+    return MetricModel(encoder, huber_delta, "sum")
+
+
+class ModelRef(NamedTuple):
+    name: str
+    version: int | None
+    path: Path | None = None  # a model or version folder given directly, outside --repo
+
+
+def parse_names(text: str) -> list[ModelRef]:
+    refs = []
+    for item in (s.strip() for s in text.split(",")):
+        if not item:
+            continue
+        if "/" in item:
+            refs.append(ModelRef(item, None, Path(item)))
+            continue
+        name, _, version = item.partition(":")
+        if version and not (version.isdigit() and int(version) > 0):
+            raise EvalError(f"--names: {item!r}: the version must be a positive integer")
+        refs.append(ModelRef(name, int(version) if version else None))
+    if not refs:
+        raise EvalError("--names: give at least one model, e.g. --names dpn,inverse,vae,pixel")
+    return refs
+
+
+def _version_folder(repo: Path, ref: ModelRef) -> Path:
+    if ref.path is not None:
+        if (ref.path / MANIFEST).is_file():
+            return ref.path
+        repo, ref = ref.path.parent, ModelRef(ref.path.name, None)
+    elif not Path(repo).is_dir():
+        raise EvalError(f"--repo {repo}: no such folder")
+    versions = list_versions(repo, ref.name)
+    if not versions:
+        available = ", ".join(list_models(repo)) or "none"
+        raise EvalError(f"--names: no model {ref.name!r} in {repo} (models there: {available})")
+    version = versions[-1] if ref.version is None else ref.version
+    if version not in versions:
+        raise EvalError(f"--names: model {ref.name!r} has no version {version} (versions: {versions})")
+    return version_path(repo, ref.name, version)
+
+
+def load_models(repo: Path, refs: Sequence[ModelRef], device: str = "cpu") -> list[LoadedModel]:
+    """Each ref's version (NAME: latest in `repo`, NAME:V, or a model/version folder path), verified."""
+    loaded = []
+    for ref in refs:
+        folder = _version_folder(repo, ref)
+        try:
+            loaded.append(load_version(folder, device))
+        except CheckpointError as exc:
+            raise EvalError(f"--names: {folder} cannot be loaded: {exc}") from exc
+    return loaded
+
+
+def _split(dataset: Dataset, cfg: EvalConfig, models: Sequence[LoadedModel]) -> tuple[np.ndarray, float, int]:
+    """Held-out episodes: the split the (first) model was trained with unless given explicitly."""
+    trained = next((m.manifest.training_config for m in models if m.manifest.training_config), {})
+    fraction = cfg.val_fraction if cfg.val_fraction is not None else float(trained.get("val_fraction", 0.1))
+    split_seed = cfg.split_seed if cfg.split_seed is not None else int(trained.get("seed", 0))
+    try:
+        _, val = dataset.split(fraction, split_seed)
+    except ValueError as exc:
+        raise EvalError(f"--val-fraction: {exc}") from exc
+    return val, fraction, split_seed
+
+
+def _row(label: str, method: str, model: str, latent_dim: int, steps: int) -> dict[str, Any]:
+    return {
+        "label": label,
+        "method": method,
+        "model": model,
+        "latent_dim": latent_dim,
+        "steps_trained": steps,
+    }
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Run the whole evaluation described by `cfg`, write its files, and return every number."""
+    if cfg.data is None:
+        raise EvalError("--data: required (a dataset folder written by dpn collect)")
+    for flag, value in (("--goals", cfg.goals), ("--pairs", cfg.pairs), ("--batch-size", cfg.batch_size)):
+        if value < 1:
+            raise EvalError(f"{flag} must be >= 1, got {value}")
+    refs = parse_names(cfg.names)
+    models = load_models(cfg.repo, refs, cfg.device)
+    try:
+        dataset = Dataset.open(cfg.data)
+        episodes = dataset.load()
+    except DatasetError as exc:
+        raise EvalError(f"--data: {exc}") from exc
+    size = int(dataset.manifest["image_size"])
+    for m in models:
+        try:
+            check_images(torch.from_numpy(episodes["images"][0, :1]), m.manifest.input.image_size)
+        except ValueError as exc:
+            raise EvalError(
+                f"--data: {m.manifest.name}:{m.manifest.version} takes {m.manifest.input.image_size}px frames, "
+                f"the dataset has {size}px ({exc})"
+            ) from exc
+        if m.manifest.dataset_fingerprint not in (None, dataset.fingerprint):
+            print(
+                f"note: {m.manifest.name}:{m.manifest.version} was trained on another dataset",
+                file=sys.stderr,
+            )
+    val, fraction, split_seed = _split(dataset, cfg, models)
+
+    metrics = {f"{m.manifest.name}:{m.manifest.version}": MetricModel.from_loaded(m) for m in models}
+    rows = [
+        _row(label, m.manifest.method, label, m.manifest.latent_dim, m.manifest.steps_trained)
+        | {"dataset_fingerprint": m.manifest.dataset_fingerprint}
+        for label, m in zip(metrics, models, strict=True)
+    ]
+    learned = next((m for m in models if m.manifest.encoder_config().kind != "pixel"), None)
+    if cfg.control and learned is not None:
+        config = learned.manifest.encoder_config()
+        label = f"control (untrained, as {learned.manifest.name}:{learned.manifest.version})"
+        metrics[label] = control_model(config, cfg.seed, learned.manifest.huber_delta)
+        rows.append(_row(label, "control", "untrained", config.latent_dim, 0))
+
+    scores = spearman_table(
+        metrics, episodes, val, cfg.pairs, cfg.goals, cfg.seed, cfg.batch_size, cfg.device
+    )
+    rng = np.random.default_rng(cfg.seed + 1)
+    trajectories = eval_plots.approach_trajectories(
+        dataset.manifest, episodes, val, cfg.trajectories, cfg.trajectory_steps, rng
+    )
+    curves = {}
+    for row in rows:
+        model = metrics[row["label"]]
+        embed_fn = partial(embed, model.encoder, batch_size=cfg.batch_size, device=cfg.device)
+        curves[row["label"]] = eval_plots.trajectory_distances(
+            embed_fn, model.huber_delta, model.reward_reduction, trajectories
+        )
+        along = [
+            spearman(c, t.true_distance) for c, t in zip(curves[row["label"]], trajectories, strict=True)
+        ]
+        row["spearman"] = scores[row["label"]]
+        row["trajectory_spearman"] = float(np.nanmean(along)) if along else math.nan
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    table = eval_plots.format_table(rows)
+    if any(n > 1 for n in Counter(r["method"] for r in rows).values()):
+        table += "\n\nMean ± std over the models of each method:\n\n" + eval_plots.format_summary(rows)
+    header = (
+        f"Held-out: {len(val)} episodes ({len(val) * episodes['images'].shape[1]} frames) of {cfg.data} "
+        f"(split val_fraction={fraction}, seed={split_seed}); {cfg.pairs} random and {cfg.pairs} local pairs, "
+        f"{cfg.goals} goals; eval seed {cfg.seed}."
+    )
+    (cfg.out / "metric_table.md").write_text(header + "\n\n" + table + "\n")
+    plot_path = cfg.out / "metric_along_trajectory.png"
+    legend = {
+        r["label"] if r["label"].startswith(r["method"]) else f"{r['method']} ({r['label']})": r["label"]
+        for r in rows
+    }
+    eval_plots.plot_trajectories({k: curves[v] for k, v in legend.items()}, trajectories, plot_path)
+    report = {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+        "dataset": {"path": str(cfg.data), "fingerprint": dataset.fingerprint, "image_size": size},
+        "split": {"val_fraction": fraction, "seed": split_seed, "episodes": [int(i) for i in val]},
+        "rows": rows,
+        "by_method": eval_plots.method_summary(rows),
+        "trajectories": {
+            "source": trajectories[0].source if trajectories else None,
+            "true_distance": [t.true_distance.tolist() for t in trajectories],
+            "metric_distance": {k: [c.tolist() for c in v] for k, v in curves.items()},
+        },
+        "header": header,
+        "table_markdown": table,
+        "files": {"table": str(cfg.out / "metric_table.md"), "plot": str(plot_path)},
+    }
+    (cfg.out / "metrics.json").write_text(json.dumps(eval_plots.json_safe(report), indent=2) + "\n")
+    return report
+
+
+def main(argv: list[str]) -> int:
+    try:
+        cfg = tyro.cli(EvalConfig, args=argv, prog="dpn eval-metric", description=__doc__)
+    except SystemExit as exc:  # --help (0) or a usage error (2), already printed by tyro
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        report = evaluate(cfg)
+    except EvalError as exc:
+        print(f"dpn eval-metric: error: {exc}", file=sys.stderr)
+        return 2
+    print(report["header"] + "\n\n" + report["table_markdown"])
+    print(f"wrote {cfg.out / 'metric_table.md'}, {cfg.out / 'metrics.json'}, {report['files']['plot']}")
+    return 0

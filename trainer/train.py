@@ -1,0 +1,356 @@
+"""`dpn train`: fit a metric on a random-interaction dataset, log it, and export its encoder.
+
+    dpn train --data data/reacher48 --method dpn --preset cpu --steps 6000 --name reach
+
+Writes, under the run folder (default runs/<name>): `train.csv` and `val.csv` (one row per log or
+validation step), TensorBoard scalars in `tb/`, and the training state `state.safetensors` +
+`state.json` that `--resume` continues from; then exports the encoder alone as the next version of
+`<repo>/<name>`. The method's model lives in its own module; this file only loops and logs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import tyro
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from metric.checkpoint import Manifest, save_version, version_path
+from metric.reward import HUBER_DELTA
+from sim.dataset import Dataset, DatasetError, SegmentSampler
+from trainer.config import METHOD_NAMES, PRESETS, TrainConfig
+from trainer.methods import Method, MethodUnavailable, build_method, to_batch
+
+STATE_TENSORS = "state.safetensors"
+STATE_JSON = "state.json"
+FLOOR_RATIO_WARN = 0.9
+# Fields that may differ between a run and its --resume: they say how far and where, not what.
+RESUME_FREE_FIELDS = {"steps", "resume", "device", "threads", "val_every", "log_every", "save_every"}
+
+
+class UsageError(Exception):
+    """Bad input to `dpn train`: printed as one line, exit code 2."""
+
+
+def parse_config(argv: list[str]) -> TrainConfig:
+    preset = "cpu"
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            preset = argv[i + 1]
+        elif arg.startswith("--preset="):
+            preset = arg.split("=", 1)[1]
+    if preset not in PRESETS:
+        raise UsageError(f"--preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    return tyro.cli(TrainConfig, default=PRESETS[preset], args=argv, prog="dpn train")
+
+
+def check_config(config: TrainConfig) -> None:
+    if config.data is None:
+        raise UsageError("--data: required (a dataset folder written by `dpn collect`)")
+    if not Path(config.data).is_dir():
+        raise UsageError(f"--data: {config.data} is not a folder")
+    if config.method not in METHOD_NAMES:
+        raise UsageError(
+            f"--method: unknown method {config.method!r} (choose from {', '.join(METHOD_NAMES)})"
+        )
+    for field in ("steps", "batch_size", "horizon", "val_every", "log_every", "save_every", "val_segments"):
+        if getattr(config, field) < 1:
+            raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
+    if config.lr <= 0:
+        raise UsageError(f"--lr: must be > 0, got {config.lr}")
+    if config.device not in ("auto", "cpu", "cuda"):
+        raise UsageError(f"--device: must be auto, cpu or cuda, got {config.device!r}")
+    if config.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device: cuda requested but no CUDA device is available")
+
+
+def config_dict(config: TrainConfig) -> dict[str, Any]:
+    data = dataclasses.asdict(config)
+    data["encoder"] = config.encoder.to_dict()
+    return json.loads(json.dumps(data, default=str))
+
+
+def action_floors(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Var(a_i) per action dim (the MSE of predicting the mean action), and the same for H-step sums."""
+    per_step = actions.reshape(-1, actions.shape[-1]).var(axis=0)
+    windows = np.lib.stride_tricks.sliding_window_view(actions, horizon, axis=1).sum(axis=-1)
+    summed = windows.reshape(-1, actions.shape[-1]).var(axis=0)
+    return per_step.astype(np.float64), summed.astype(np.float64)
+
+
+class CsvLog:
+    """Append-only wide CSV whose columns are fixed by its first row (kept across --resume)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.columns: list[str] | None = None
+        if path.is_file():
+            with open(path, newline="") as fh:
+                self.columns = next(csv.reader(fh), None)
+
+    def write(self, row: dict[str, float]) -> None:
+        new = self.columns is None
+        if self.columns is None:
+            self.columns = list(row)
+        with open(self.path, "a", newline="") as fh:
+            writer = csv.DictWriter(fh, self.columns, extrasaction="ignore", restval="")
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+
+def save_state(
+    run_dir: Path,
+    method: Method,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    rng: np.random.Generator,
+    config: TrainConfig,
+) -> None:
+    """Weights, optimiser moments and RNGs as safetensors; everything else as JSON. Never a pickle."""
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in method.state_dict().items()}
+    opt = optimizer.state_dict()
+    scalars: dict[str, dict[str, Any]] = {}
+    for idx, entry in opt["state"].items():
+        for key, value in entry.items():
+            if torch.is_tensor(value):
+                tensors[f"optim.{idx}.{key}"] = value.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(idx), {})[key] = value
+    tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available():
+        tensors["rng.cuda"] = torch.cuda.get_rng_state()
+    meta = {
+        "step": step,
+        "config": config_dict(config),
+        "param_groups": opt["param_groups"],
+        "optim_scalars": scalars,
+        "numpy_rng": rng.bit_generator.state,
+    }
+    tmp = run_dir / f"{STATE_TENSORS}.tmp"
+    save_file(tensors, str(tmp), metadata={"step": str(step)})
+    (run_dir / f"{STATE_JSON}.tmp").write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, run_dir / STATE_TENSORS)
+    os.replace(run_dir / f"{STATE_JSON}.tmp", run_dir / STATE_JSON)
+
+
+def load_state(
+    run_dir: Path,
+    method: Method,
+    optimizer: torch.optim.Optimizer,
+    rng: np.random.Generator,
+    config: TrainConfig,
+) -> int:
+    try:
+        meta = json.loads((run_dir / STATE_JSON).read_text())
+        tensors = load_file(str(run_dir / STATE_TENSORS))
+    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
+        raise UsageError(f"--resume: no readable training state in {run_dir} ({exc})") from exc
+    saved, current = meta["config"], config_dict(config)
+    differs = sorted(k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k) != current[k])
+    if differs:
+        raise UsageError(f"--resume: options differ from the saved run in {differs}; pass the same ones")
+    method.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict[str, Any]] = defaultdict(dict)
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            _, idx, name = key.split(".", 2)
+            state[int(idx)][name] = value
+    for idx, entry in meta["optim_scalars"].items():
+        state[int(idx)].update(entry)
+    optimizer.load_state_dict({"state": dict(state), "param_groups": meta["param_groups"]})
+    torch.set_rng_state(tensors["rng.torch"])
+    if "rng.cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["rng.cuda"])
+    rng.bit_generator.state = meta["numpy_rng"]
+    return int(meta["step"])
+
+
+def validate(
+    method: Method, segments: list[Any], device: torch.device, floors: tuple[np.ndarray, np.ndarray]
+) -> dict[str, float]:
+    """Mean of the method's validation metrics over fixed held-out segments, plus MSE / floor."""
+    method.eval()
+    totals: dict[str, float] = defaultdict(float)
+    count = 0
+    with torch.no_grad():
+        for segment in segments:
+            n = len(segment.actions)
+            for key, value in method.validate(to_batch(segment, device)).items():
+                totals[key] += value * n
+            count += n
+    method.train()
+    metrics = {k: v / count for k, v in totals.items()}
+    for key in list(metrics):
+        for prefix, floor in (("action_mse_d", floors[0]), ("summed_action_mse_d", floors[1])):
+            if key.startswith(prefix) and key[len(prefix) :].isdigit():
+                metrics[f"{key}_over_floor"] = metrics[key] / max(
+                    float(floor[int(key[len(prefix) :])]), 1e-12
+                )
+    return metrics
+
+
+def floor_dims(metrics: dict[str, float]) -> list[int]:
+    """Action dims whose validation MSE sits at the mean-action floor."""
+    prefix = "action_mse_d"
+    return sorted(
+        int(k[len(prefix) : -len("_over_floor")])
+        for k, v in metrics.items()
+        if k.startswith(prefix) and k.endswith("_over_floor") and v > FLOOR_RATIO_WARN
+    )
+
+
+def export(
+    method: Method, config: TrainConfig, name: str, dataset: Dataset, step: int, val: dict[str, float]
+) -> Manifest:
+    finite = {k: float(v) for k, v in val.items() if math.isfinite(v)}
+    return save_version(
+        config.repo, name, method.encoder, method.encoder_config, config.method,
+        dataset_fingerprint=dataset.fingerprint, steps_trained=step, validation_metrics=finite,
+        training_config=config_dict(config), huber_delta=config.huber_delta or HUBER_DELTA,
+        reward_reduction=method.reward_reduction,
+    )  # fmt: skip
+
+
+def train(config: TrainConfig, log: Any = print) -> Manifest:
+    """Run one training job from a checked config; returns the exported version's manifest."""
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    device = torch.device("cuda" if config.device != "cpu" and torch.cuda.is_available() else "cpu")
+    try:
+        dataset = Dataset.open(config.data or "")
+        episodes = dataset.load()
+        train_idx, val_idx = dataset.split(config.val_fraction, config.seed)
+    except (DatasetError, ValueError) as exc:
+        raise UsageError(f"--data: {exc}") from exc
+    size = int(episodes["images"].shape[2])
+    config = dataclasses.replace(config, encoder=dataclasses.replace(config.encoder, image_size=size))
+    length, action_dim = episodes["actions"].shape[1:]
+    if config.join_state:
+        config = dataclasses.replace(config, state_dim=int(episodes["states"].shape[-1]))
+    if config.horizon > length:
+        raise UsageError(f"--horizon: must be <= the episode length {length}, got {config.horizon}")
+    name = config.name or config.method
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    try:
+        method = build_method(config.method, config, int(action_dim), config.horizon).to(device)
+    except MethodUnavailable as exc:
+        raise UsageError(f"--method: {exc}") from exc
+    if not method.trainable:
+        manifest = export(method, config, name, dataset, 0, {})
+        log(f"exported {config.method} (no training): {version_path(config.repo, name, manifest.version)}")
+        return manifest
+
+    run_dir = Path(config.out or Path("runs") / name)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    floors = action_floors(episodes["actions"][train_idx], config.horizon)
+    sampler = SegmentSampler(episodes, train_idx, config.horizon)
+    val_sampler = SegmentSampler(episodes, val_idx, config.horizon)
+    val_rng = np.random.default_rng(config.seed + 1)
+    chunk = 4 * config.batch_size
+    val_segments = [
+        val_sampler.sample(min(chunk, config.val_segments - i), val_rng)
+        for i in range(0, config.val_segments, chunk)
+    ]
+    optimizer = torch.optim.Adam(method.parameters(), lr=config.lr)
+    step = load_state(run_dir, method, optimizer, rng, config) if config.resume else 0
+    if not config.resume:
+        for stale in ("train.csv", "val.csv"):
+            (run_dir / stale).unlink(missing_ok=True)
+    from torch.utils.tensorboard import SummaryWriter  # slow import: only once training really starts
+
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if config.resume else None)
+    train_csv, val_csv = CsvLog(run_dir / "train.csv"), CsvLog(run_dir / "val.csv")
+    log(f"{config.method} on {config.data} ({len(train_idx)} train / {len(val_idx)} val episodes, {size}px), "
+        f"device {device}, floor Var(a) per dim {np.round(floors[0], 4).tolist()}")  # fmt: skip
+    val: dict[str, float] = {}
+    sums: dict[str, float] = defaultdict(float)
+    started, n_logged = time.monotonic(), 0
+    warned = False
+    bar = tqdm(total=config.steps, initial=step, desc=f"train {name}", dynamic_ncols=True, leave=True)
+    while step < config.steps:
+        batch = to_batch(sampler.sample(config.batch_size, rng), device)
+        loss, terms = method.loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(method.parameters(), config.grad_clip)
+        optimizer.step()
+        step += 1
+        bar.update(1)
+        for key, value in terms.items():
+            sums[key] += value
+        n_logged += 1
+        if step % config.log_every == 0 or step == config.steps:
+            row = {k: v / n_logged for k, v in sums.items()}
+            for i, alpha in enumerate(getattr(method, "alpha_values", list)()):
+                row[f"alpha_{i}"] = alpha
+            row["wall_s"] = time.monotonic() - started
+            for key, value in row.items():
+                writer.add_scalar(f"train/{key}", value, step)
+            train_csv.write({"step": step, **row})
+            shown = {
+                k: f"{row[k]:.3g}"
+                for k in ("loss", "action_mse", "kl", "plan_before", "plan_after")
+                if k in row
+            }
+            bar.set_postfix(shown)
+            sums.clear()
+            n_logged = 0
+        if step % config.val_every == 0 or step == config.steps:
+            val = validate(method, val_segments, device, floors)
+            for key, value in val.items():
+                writer.add_scalar(f"val/{key}", value, step)
+            val_csv.write({"step": step, "wall_s": time.monotonic() - started, **val})
+            ratios = [
+                f"{val[k]:.2f}" for k in sorted(val) if k.startswith("action_mse_d") and k.endswith("_floor")
+            ]
+            if ratios:
+                bar.write(
+                    f"step {step}: val action MSE / floor per dim {', '.join(ratios)}, kl {val.get('kl', 0):.3g}"
+                )
+            stuck = floor_dims(val)
+            if stuck and step >= config.floor_warn_fraction * config.steps and not warned:
+                warned = True
+                bar.write(
+                    f"WARNING: step {step}: validation action MSE is above {FLOOR_RATIO_WARN} x the mean-action "
+                    f"floor in dims {stuck}: the planner is not carrying the goal image to those actions"
+                )
+        if step % config.save_every == 0 or step == config.steps:
+            save_state(run_dir, method, optimizer, step, rng, config)
+    bar.close()
+    writer.close()
+    manifest = export(method, config, name, dataset, step, val)
+    wall = time.monotonic() - started
+    log(f"trained {step} steps in {wall:.0f} s this session")
+    if floor_dims(val):
+        log(f"WARNING: final validation action MSE sits at the mean-action floor in dims {floor_dims(val)}")
+    log(f"wrote {run_dir / 'train.csv'}, {run_dir / 'val.csv'}, {run_dir / 'tb'}")
+    log(f"wrote training state {run_dir / STATE_TENSORS} + {STATE_JSON} (for --resume)")
+    log(f"exported {version_path(config.repo, name, manifest.version)} (version {manifest.version})")
+    return manifest
+
+
+def main(argv: list[str]) -> int:
+    try:
+        config = parse_config(argv)
+        check_config(config)
+        train(config)
+    except UsageError as exc:
+        print(f"dpn train: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
