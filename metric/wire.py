@@ -18,6 +18,7 @@ import base64
 import binascii
 import io
 import json
+import math
 import struct
 from typing import Any
 
@@ -109,7 +110,7 @@ def decode_npy(data: bytes) -> np.ndarray:
     ):
         raise WireError(f"npy shape must be a tuple of at most {MAX_NDIM} non-negative ints, got {shape!r}")
     dtype = NPY_DTYPES[descr]
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize
     body = memoryview(data)[start + header_len :]
     if len(body) != expected:
         raise WireError(f"npy data is {len(body)} bytes but shape {list(shape)} of {descr} needs {expected}")
@@ -221,7 +222,7 @@ def decode_frames(data: bytes, max_frames: int = 4) -> list[np.ndarray]:
         shape = struct.unpack_from(f"<{ndim}I", data, offset)
         offset += 4 * ndim
         dtype = FRAME_DTYPES[code]
-        size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        size = math.prod(shape) * dtype.itemsize
         if len(data) - offset < size:
             raise WireError(
                 f"frame {index}: shape {list(shape)} needs {size} data bytes, {len(data) - offset} left"

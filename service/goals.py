@@ -68,15 +68,36 @@ class GoalStore:
         self._db.execute(SCHEMA)
         self._db.execute(ACTIVE_SCHEMA)
         self._goals: dict[str, Goal] = {}
-        for goal_id, h, w, pixels, revision, updated_at in self._db.execute(
-            "SELECT goal_id, height, width, pixels, revision, updated_at FROM goals"
-        ):
-            image = np.frombuffer(pixels, dtype=np.uint8).reshape(h, w, 3)
-            self._goals[goal_id] = Goal(goal_id, image, revision, updated_at)
+        for row in self._db.execute("SELECT goal_id, height, width, pixels, revision, updated_at FROM goals"):
+            goal = self._row_to_goal(row)
+            self._goals[goal.goal_id] = goal
         self._revision = max((g.revision for g in self._goals.values()), default=0)
 
     def get(self, goal_id: str) -> Goal | None:
-        return self._goals.get(goal_id)
+        goal = self._goals.get(goal_id)
+        if goal is None:
+            # Replicas share the SQLite file: a goal another replica registered is read on first use.
+            goal = self._read(goal_id)
+        return goal
+
+    def _read(self, goal_id: str) -> Goal | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT goal_id, height, width, pixels, revision, updated_at FROM goals WHERE goal_id = ?",
+                (goal_id,),
+            ).fetchone()
+            if row is None:
+                return None
+            goal = self._row_to_goal(row)
+            self._goals[goal_id] = goal
+            self._revision = max(self._revision, goal.revision)
+        return goal
+
+    @staticmethod
+    def _row_to_goal(row: tuple[str, int, int, bytes, int, str]) -> Goal:
+        goal_id, h, w, pixels, revision, updated_at = row
+        image = np.frombuffer(pixels, dtype=np.uint8).reshape(h, w, 3)
+        return Goal(goal_id, image, revision, updated_at)
 
     def all(self) -> list[Goal]:
         return sorted(self._goals.values(), key=lambda g: g.goal_id)

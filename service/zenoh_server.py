@@ -82,7 +82,10 @@ class ZenohServer:
         }
         for name, handler in handlers.items():
             key = f"{self.ns}/{name}"
-            self._declared.append(session.declare_queryable(key, self._dispatcher(key, name, handler)))
+            # complete=True lets Zenoh route each query to one replica instead of every one of them.
+            self._declared.append(
+                session.declare_queryable(key, self._dispatcher(key, name, handler), complete=True)
+            )
         self.liveliness_key = f"{self.ns}/service/{session.zid()}"
         self._declared.append(session.liveliness().declare_token(self.liveliness_key))
         log.info("zenoh: serving %s/{embed,reward,models} as %s", self.ns, session.zid())

@@ -133,11 +133,6 @@ def test_rollout_script_switches_every_replica(cluster: Cluster, client: ZenohRe
     assert [replica.active() for replica in cluster.replicas] == [1, 1]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="service/zenoh_server.py declares its queryables without complete=True, so Zenoh's default "
-    "query target sends every query to every replica: N replicas do N times the work",
-)
 def test_each_zenoh_query_is_computed_by_one_replica(cluster: Cluster, client: ZenohRewardClient) -> None:
     before = sum(replica.zenoh_answered("reward") for replica in cluster.replicas)
     for seed in range(20, 30):
@@ -146,11 +141,6 @@ def test_each_zenoh_query_is_computed_by_one_replica(cluster: Cluster, client: Z
     assert sum(replica.zenoh_answered("reward") for replica in cluster.replicas) - before == 10
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="service/goals.py reads the goal table once at start: a goal PUT on one replica is unknown "
-    "to the others, even when they share the SQLite file",
-)
 def test_a_goal_registered_on_one_replica_resolves_on_another(cluster: Cluster) -> None:
     first, second = cluster.replicas
     put = httpx.put(f"{first.url}/v1/goals/shared-goal", json={"image": encode_png(images(1, 77)[0])})
