@@ -18,6 +18,7 @@ from typing import Any, Literal
 import httpx
 import numpy as np
 
+from clients.chunking import BatchLimit, join_embeddings, join_rewards
 from clients.results import (
     BadRequest,
     ClientError,
@@ -109,6 +110,8 @@ class RewardClient:
         timeout_s: connect/read timeout of one try.
         retry: what to do when the service is down or busy.
         transport: an httpx transport to send through (for example one that counts requests).
+        max_batch: most images per request; bigger batches are split and the replies joined (None:
+            send whole, and learn the service's max_batch from its first 413 for too many images).
     """
 
     def __init__(
@@ -122,6 +125,7 @@ class RewardClient:
         timeout_s: float = 10.0,
         retry: RetryPolicy | None = None,
         transport: httpx.BaseTransport | None = None,
+        max_batch: int | None = None,
     ) -> None:
         if encoding not in ("npy", "json"):
             raise ValueError(f"encoding must be 'npy' or 'json', got {encoding!r}")
@@ -130,6 +134,7 @@ class RewardClient:
         self.version = version
         self.encoding: Encoding = encoding
         self.retry = retry or RetryPolicy()
+        self.limit = BatchLimit(max_batch)
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self._http = httpx.Client(
             base_url=self.url,
@@ -142,9 +147,16 @@ class RewardClient:
     # ------------------------------------------------------------ inference
 
     def embed(self, images: Any, *, model: str | None = None, version: int | None = None) -> EmbedResult:
-        """Embeddings float32 [N, D] of uint8 [N, H, W, 3] images."""
+        """Embeddings float32 [N, D] of uint8 [N, H, W, 3] images (split by max_batch, see chunking)."""
         batch = as_images(images)
-        model, version = model or self.model, version or self.version
+        model = model or self.model
+
+        def call(chunk: np.ndarray, version: int | None) -> EmbedResult:
+            return self._embed_once(chunk, model, version)
+
+        return self.limit.chunked(call, batch, version or self.version, join_embeddings)
+
+    def _embed_once(self, batch: np.ndarray, model: str | None, version: int | None) -> EmbedResult:
         if self.encoding == "npy":
             response = self._send(
                 "POST",
@@ -174,12 +186,27 @@ class RewardClient:
         if (goal_id is None) == (goal_image is None):
             raise BadRequest("give exactly one of goal_id and goal_image")
         batch = as_images(images)
-        model, version = model or self.model, version or self.version
+        goal = None if goal_image is None else as_image(goal_image)
+        model = model or self.model
+
+        def call(chunk: np.ndarray, version: int | None) -> RewardResult:
+            return self._reward_once(chunk, goal_id, goal, model, version)
+
+        return self.limit.chunked(call, batch, version or self.version, join_rewards)
+
+    def _reward_once(
+        self,
+        batch: np.ndarray,
+        goal_id: str | None,
+        goal: np.ndarray | None,
+        model: str | None,
+        version: int | None,
+    ) -> RewardResult:
         if self.encoding == "npy":
             params = _params(model=model, version=version, goal_id=goal_id)
-            if goal_image is not None:
+            if goal is not None:
                 # The goal rides as the last row (the server's goal_in_batch form).
-                batch = np.concatenate([batch, as_image(goal_image)[None]])
+                batch = np.concatenate([batch, goal[None]])
                 params["goal_in_batch"] = "true"
             response = self._send(
                 "POST", "/v1/reward", content=encode_npy(batch), params=params, headers=_npy_headers()
@@ -191,10 +218,10 @@ class RewardClient:
                 "images": [encode_png(i) for i in batch],
                 **_params(model=model, version=version),
             }
-            if goal_id is not None:
+            if goal is None:
                 body["goal_id"] = goal_id
             else:
-                body["goal_image"] = encode_png(as_image(goal_image))
+                body["goal_image"] = encode_png(goal)
             response = self._send("POST", "/v1/reward", json=body)
             data = response.json()
             rewards = np.asarray(data["rewards"], dtype=np.float32)
@@ -294,7 +321,7 @@ class RewardClient:
                             time.monotonic() - first_failure,
                         )
                     return response
-                error = error_for_status(response.status_code, _detail(response))
+                error = error_for_status(response.status_code, _detail(response), _json_body(response))
                 if response.status_code != 503:
                     raise error
                 problem = f"503 {error.message}"
@@ -344,11 +371,16 @@ def _served(response: httpx.Response) -> tuple[str, int]:
     return str(name), int(version)
 
 
-def _detail(response: httpx.Response) -> str:
+def _json_body(response: httpx.Response) -> Any:
     try:
-        detail = response.json().get("detail")
-    except (ValueError, AttributeError):
-        detail = None
+        return response.json()
+    except ValueError:
+        return None
+
+
+def _detail(response: httpx.Response) -> str:
+    body = _json_body(response)
+    detail = body.get("detail") if isinstance(body, dict) else None
     if isinstance(detail, list):  # FastAPI's own validation errors
         detail = "; ".join(str(d.get("msg", d)) for d in detail)
     return str(detail) if detail else (response.text[:500] or response.reason_phrase)

@@ -84,10 +84,11 @@ def goal_info(body: dict[str, Any]) -> GoalInfo:
 class ClientError(Exception):
     """A request the service refused or could not answer; `message` is the service's own words."""
 
-    def __init__(self, message: str, status: int | None = None) -> None:
+    def __init__(self, message: str, status: int | None = None, max_batch: int | None = None) -> None:
         super().__init__(message if status is None else f"{status}: {message}")
         self.message = message
         self.status = status
+        self.max_batch = max_batch  # on a 413 for too many images: the most the service takes
 
 
 class BadRequest(ClientError):
@@ -114,13 +115,15 @@ class ServerError(ClientError):
     """Any other failure reply (a 5xx); the service should never send one for bad input."""
 
 
-def error_for_status(status: int, message: str) -> ClientError:
-    """The typed exception for an HTTP status (Zenoh errors carry the same status in their message)."""
+def error_for_status(status: int, message: str, body: Any = None) -> ClientError:
+    """The typed exception for an HTTP status and error body (Zenoh reply_errs carry the same)."""
     kinds: dict[int, type[ClientError]] = {401: Unauthorized, 403: Unauthorized, 404: NotFound, 409: Conflict}
+    limit = body.get("max_batch") if isinstance(body, dict) else None
+    max_batch = limit if isinstance(limit, int) and not isinstance(limit, bool) and limit >= 1 else None
     if status in kinds:
         return kinds[status](message, status)
     if status == 503:
         return Unavailable(message, status)
     if 400 <= status < 500:
-        return BadRequest(message, status)
+        return BadRequest(message, status, max_batch)
     return ServerError(message, status)

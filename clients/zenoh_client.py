@@ -1,12 +1,10 @@
 """`ZenohRewardClient`: the reward service over Zenoh queries, with `RewardClient`'s interface.
 
-Queries go to `<ns>/embed`, `<ns>/reward` and `<ns>/models` (docs/wire.md): the payload is DPN tensor
-frames, model/version/goal_id ride in a JSON attachment, and a failure comes back as `reply_err` with
-`{"status", "detail"}`, which becomes the same typed exception the HTTP client raises.
-
-The service has no goal queryable, so `put_goal` here keeps the goal image in this client and sends it
-as the second frame of each reward query (the service embeds it in the same forward pass); a goal_id
-this client does not hold is sent as such and resolved by the service's goal registry.
+Queries go to `<ns>/embed`, `<ns>/reward`, `<ns>/models` and `<ns>/goals/{put,get,list,delete}`
+(docs/wire.md): the payload is DPN tensor frames, model/version/goal_id ride in a JSON attachment, and
+a failure comes back as `reply_err` with `{"status", "detail"}`, which becomes the same typed exception
+the HTTP client raises. Goals live in the service's goal store, so a goal registered here is usable
+over HTTP and the other way round.
 """
 
 from __future__ import annotations
@@ -15,11 +13,11 @@ import json
 import logging
 import time
 from collections.abc import Sequence
-from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 
+from clients.chunking import BatchLimit, join_embeddings, join_rewards
 from clients.http_client import RetryPolicy, as_image, as_images
 from clients.results import (
     BadRequest,
@@ -31,6 +29,7 @@ from clients.results import (
     ServerError,
     Unavailable,
     error_for_status,
+    goal_info,
     model_info,
 )
 from metric.wire import (
@@ -53,10 +52,12 @@ class ZenohRewardClient:
         connect: Zenoh endpoints to connect to, e.g. ["tcp/127.0.0.1:7447"] (ignored if `session` is given).
         namespace: the service's key prefix.
         model, version: as for `RewardClient`.
+        token: the admin token, sent with goal writes (needed where the service sets admin_goal_writes).
         timeout_s: how long one query waits for its reply.
         retry: retries while no service answers (restart, not yet up); 503s are retried too.
         scouting: Zenoh multicast scouting (off unless asked: explicit endpoints are predictable).
         session: an open zenoh.Session to use instead of opening one (it is not closed by `close`).
+        max_batch: as for `RewardClient` (split bigger batches; None: learn it from the first 413).
     """
 
     def __init__(
@@ -66,33 +67,39 @@ class ZenohRewardClient:
         model: str | None = None,
         version: int | None = None,
         *,
+        token: str | None = None,
         timeout_s: float = 10.0,
         retry: RetryPolicy | None = None,
         scouting: bool = False,
         session: Any = None,
+        max_batch: int | None = None,
     ) -> None:
         import zenoh
 
         self.namespace = namespace
         self.model = model
         self.version = version
+        self.token = token
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
+        self.limit = BatchLimit(max_batch)
         self._own_session = session is None
         self.session = session or zenoh.open(
             zenoh_config("peer", connect=connect, multicast_scouting=scouting)
         )
-        self._goals: dict[str, np.ndarray] = {}
         self.queries = 0
 
     # ------------------------------------------------------------ inference
 
     def embed(self, images: Any, *, model: str | None = None, version: int | None = None) -> EmbedResult:
         batch = as_images(images)
-        frames, meta = self._query(
-            "embed", encode_frames(batch), _meta(model or self.model, version or self.version)
-        )
-        return EmbedResult(np.array(frames[0], dtype=np.float32), *_served(meta))
+        model = model or self.model
+
+        def call(chunk: np.ndarray, version: int | None) -> EmbedResult:
+            frames, meta = self._query("embed", encode_frames(chunk), _meta(model, version))
+            return EmbedResult(np.array(frames[0], dtype=np.float32), *_served(meta))
+
+        return self.limit.chunked(call, batch, version or self.version, join_embeddings)
 
     def reward(
         self,
@@ -106,30 +113,59 @@ class ZenohRewardClient:
         if (goal_id is None) == (goal_image is None):
             raise BadRequest("give exactly one of goal_id and goal_image")
         batch = as_images(images)
-        meta = _meta(model or self.model, version or self.version)
-        if goal_id is not None and goal_id in self._goals:
-            goal_image = self._goals[goal_id]
-        if goal_image is not None:
-            payload = encode_frames(batch, as_image(goal_image))
-        else:
-            payload, meta["goal_id"] = encode_frames(batch), goal_id
-        frames, reply_meta = self._query("reward", payload, meta)
-        if len(frames) != 2:
-            raise ServerError(f"reward reply holds {len(frames)} frames, expected 2 (rewards, distances)")
-        return RewardResult(
-            np.array(frames[0], np.float32), np.array(frames[1], np.float32), *_served(reply_meta)
-        )
+        goal = None if goal_image is None else as_image(goal_image)
+        model = model or self.model
 
-    # ------------------------------------------------------------ goals (client-side, see the module doc)
+        def call(chunk: np.ndarray, version: int | None) -> RewardResult:
+            meta = _meta(model, version)
+            if goal is not None:
+                payload = encode_frames(chunk, goal)
+            else:
+                payload, meta["goal_id"] = encode_frames(chunk), goal_id
+            frames, reply_meta = self._query("reward", payload, meta)
+            if len(frames) != 2:
+                raise ServerError(f"reward reply holds {len(frames)} frames, expected 2 (rewards, distances)")
+            return RewardResult(
+                np.array(frames[0], np.float32), np.array(frames[1], np.float32), *_served(reply_meta)
+            )
+
+        return self.limit.chunked(call, batch, version or self.version, join_rewards)
+
+    # ------------------------------------------------------------ goals (the service's goal store)
 
     def put_goal(self, goal_id: str, image: Any) -> GoalInfo:
-        array = as_image(image, "image")
-        self._goals[goal_id] = array.copy()
-        now = datetime.now(UTC).isoformat()
-        return GoalInfo(goal_id, array.shape[0], array.shape[1], len(self._goals), now)
+        """Register (or replace) a goal image under `goal_id`."""
+        payload = encode_frames(as_image(image, "image"))
+        data, _ = self._get(
+            f"{self.namespace}/goals/put", payload, self._goal_meta(goal_id, True), "goals/put"
+        )
+        return goal_info(_json(data, "goals/put"))
 
-    def delete_goal(self, goal_id: str) -> None:
-        self._goals.pop(goal_id, None)
+    def goals(self) -> list[GoalInfo]:
+        data, _ = self._get(f"{self.namespace}/goals/list", None, None, "goals/list")
+        return [goal_info(g) for g in _json(data, "goals/list")["goals"]]
+
+    def goal_image(self, goal_id: str) -> np.ndarray:
+        """The stored goal image, uint8 [H, W, 3]."""
+        data, _ = self._get(f"{self.namespace}/goals/get", None, self._goal_meta(goal_id, False), "goals/get")
+        try:
+            (image,) = decode_frames(data)
+        except (WireError, ValueError) as exc:
+            raise ServerError(f"goals/get reply is not one DPN tensor frame ({exc})") from exc
+        return np.array(image)
+
+    def delete_goal(self, goal_id: str) -> GoalInfo:
+        """Remove a goal; returns what was removed."""
+        data, _ = self._get(
+            f"{self.namespace}/goals/delete", None, self._goal_meta(goal_id, True), "goals/delete"
+        )
+        return goal_info(_json(data, "goals/delete"))
+
+    def _goal_meta(self, goal_id: str, write: bool) -> bytes:
+        meta: dict[str, Any] = {"goal_id": goal_id}
+        if write and self.token:
+            meta["token"] = self.token
+        return encode_attachment(meta)
 
     # ------------------------------------------------------------ models and versions
 
@@ -162,11 +198,7 @@ class ZenohRewardClient:
     def _models(self, name: str | None) -> dict[str, Any]:
         selector = f"{self.namespace}/models" + (f"?name={name}" if name else "")
         payload, _ = self._get(selector, None, None, "models")
-        try:
-            body: dict[str, Any] = json.loads(payload)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ServerError(f"models reply is not JSON ({exc})") from exc
-        return body
+        return _json(payload, "models")
 
     # ------------------------------------------------------------ plumbing
 
@@ -237,7 +269,7 @@ class ZenohRewardClient:
             # Zenoh's own errors (a timeout) are plain strings.
             text = raw.decode("utf-8", "replace")
             return Unavailable(f"zenoh query {selector!r} failed: {text}")
-        return error_for_status(status, detail)
+        return error_for_status(status, detail, body)
 
     def close(self) -> None:
         if self._own_session:
@@ -263,3 +295,13 @@ def _served(meta: dict[str, Any]) -> tuple[str, int]:
     if "model" not in meta or "version" not in meta:
         raise ServerError("the reply's attachment does not name the model version that computed it")
     return str(meta["model"]), int(meta["version"])
+
+
+def _json(payload: bytes, name: str) -> dict[str, Any]:
+    try:
+        body = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ServerError(f"{name} reply is not JSON ({exc})") from exc
+    if not isinstance(body, dict):
+        raise ServerError(f"{name} reply is not a JSON object")
+    return body

@@ -65,7 +65,11 @@ class Inference:
 
     def check_count(self, count: int) -> None:
         if count > self.max_batch:
-            raise ServiceError(413, f"batch of {count} images is over max_batch {self.max_batch}; split it")
+            raise ServiceError(
+                413,
+                f"batch of {count} images is over max_batch {self.max_batch}; split it",
+                {"max_batch": self.max_batch},
+            )
 
     def check_images(self, images: np.ndarray, served: ServedVersion, what: str = "images") -> np.ndarray:
         try:
@@ -82,22 +86,20 @@ class Inference:
             )
         return images
 
-    def start_embed(self, images: np.ndarray, model: str | None, version: int | None) -> EmbedJob:
-        served = self.registry.resolve(model, version)
+    def start_embed(self, images: np.ndarray, served: ServedVersion) -> EmbedJob:
+        """`served` comes from `registry.resolve` (which may load a pinned version: slow)."""
         self.check_images(images, served)
         return EmbedJob(served, self.batcher.submit(served, images))
 
     def start_reward(
         self,
         images: np.ndarray,
-        model: str | None,
-        version: int | None,
+        served: ServedVersion,
         goal_id: str | None = None,
         goal_image: np.ndarray | None = None,
     ) -> RewardJob:
         if (goal_id is None) == (goal_image is None):
             raise ServiceError(400, "give exactly one of goal_id and goal_image")
-        served = self.registry.resolve(model, version)
         self.check_images(images, served)
         goal: Goal | None = None
         if goal_id is not None:

@@ -5,6 +5,13 @@ then warmed up (a forward pass whose output must be finite and of the manifest's
 given the embeddings of every goal; only then does it become active, by one reference assignment.
 A request takes its `ServedVersion` once, at the start, and keeps it to the end: a swap never
 changes the version under a request, and an evicted version lives on until its last request ends.
+
+At most `keep_versions` versions of a model are loaded: the active one, the ones activated before
+it (instant rollback) and ones loaded on demand for requests that pin a version present in the
+repository (after a restart only the active one is loaded). A pinned load takes a free slot, or the
+slot of the non-active version pinned least recently if no request pinned it for `pin_idle_s`;
+otherwise it is refused with 503 (retry later), so a flood of pins to many versions costs
+refusals, never more than `keep_versions` encoders or a load per request.
 """
 
 from __future__ import annotations
@@ -16,117 +23,35 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
-from torch import nn
 
 from metric.checkpoint import (
     CheckpointError,
-    Manifest,
     list_models,
     list_versions,
     load_version,
+    read_manifest,
     version_path,
 )
 from service.errors import ServiceError
-from service.goals import Goal, GoalStore
+from service.goals import GoalStore
 from service.metrics import Metrics
+from service.served import ServedVersion, bf16_probe_images, pick_device
 from service.settings import Settings
+
+__all__ = ["ModelState", "Registry", "ServedVersion", "bf16_probe_images"]
 
 log = logging.getLogger("dpn.service")
 
 
-class ServedVersion:
-    """One loaded, verified encoder version and the goal embeddings it computed."""
-
-    def __init__(
-        self,
-        name: str,
-        version: int,
-        encoder: nn.Module,
-        manifest: Manifest,
-        device: torch.device,
-        precision: str = "fp32",
-    ) -> None:
-        self.name = name
-        self.version = version
-        self.encoder = encoder
-        self.manifest = manifest
-        self.device = device
-        self.precision = precision  # "fp32" or "bf16" (autocast); the registry decides at load
-        self.image_size = manifest.input.image_size
-        self.loaded_at = time.time()
-        self._goal_cache: dict[str, tuple[int, np.ndarray]] = {}
-        self.bf16_error: float | None = None  # max |bf16 - fp32| on the probe images, if measured
-
-    def forward(self, images: np.ndarray, precision: str | None = None) -> np.ndarray:
-        """uint8 [N, S, S, 3] -> float32 embeddings [N, D]; called from the batcher's worker thread."""
-        if not images.flags.writeable:
-            images = images.copy()  # torch refuses to wrap read-only memory (np.frombuffer of a body)
-        bf16 = (precision or self.precision) == "bf16"
-        with (
-            torch.inference_mode(),
-            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16),
-        ):
-            batch = torch.from_numpy(images).to(self.device, non_blocking=True)
-            return self.encoder(batch).float().cpu().numpy()
-
-    def goal_embedding(self, goal: Goal) -> np.ndarray | None:
-        cached = self._goal_cache.get(goal.goal_id)
-        return cached[1] if cached is not None and cached[0] == goal.revision else None
-
-    def cache_goal(self, goal: Goal, embedding: np.ndarray) -> None:
-        embedding = np.array(embedding, dtype=np.float32)
-        embedding.setflags(write=False)
-        self._goal_cache[goal.goal_id] = (goal.revision, embedding)
-
-    def forget_goal(self, goal_id: str) -> None:
-        self._goal_cache.pop(goal_id, None)
-
-    def embed_goals(self, goals: list[Goal], chunk: int) -> int:
-        """Embed every goal of this version's image size, `chunk` at a time; returns how many."""
-        fitting = [g for g in goals if g.image.shape[:2] == (self.image_size, self.image_size)]
-        for start in range(0, len(fitting), chunk):
-            part = fitting[start : start + chunk]
-            embeddings = self.forward(np.stack([g.image for g in part]))
-            for goal, embedding in zip(part, embeddings, strict=True):
-                self.cache_goal(goal, embedding)
-        return len(fitting)
-
-
 @dataclass
 class ModelState:
-    """Versions of one model name: loaded (oldest activation first), active, refused, seen."""
+    """Versions of one model name: loaded (activation order; pinned loads at the end), active, refused, seen."""
 
     name: str
     loaded: dict[int, ServedVersion] = field(default_factory=dict)
     active: ServedVersion | None = None
     refused: dict[int, str] = field(default_factory=dict)
     seen: set[int] = field(default_factory=set)
-
-
-def bf16_probe_images(size: int, count: int = 8, seed: int = 0) -> np.ndarray:
-    """Images with structure (smooth colour fields with a few bright blobs), like rendered scenes."""
-    rng = np.random.default_rng(seed)
-    ys, xs = np.mgrid[0:size, 0:size] / size
-    out = np.empty((count, size, size, 3), np.uint8)
-    for i in range(count):
-        base = rng.uniform(0, 255, 3) * (1 - 0.5 * ys[..., None]) + rng.uniform(-60, 60, 3) * xs[..., None]
-        for _ in range(3):
-            cy, cx, r = rng.uniform(0.1, 0.9), rng.uniform(0.1, 0.9), rng.uniform(0.04, 0.15)
-            blob = ((ys - cy) ** 2 + (xs - cx) ** 2) < r * r
-            base[blob] = rng.uniform(0, 255, 3)
-        out[i] = np.clip(base, 0, 255).astype(np.uint8)
-    return out
-
-
-def pick_device(setting: str) -> torch.device:
-    if setting == "cuda" or (setting == "auto" and torch.cuda.is_available()):
-        # A reward must not depend on the card it ran on: TF32 convolutions shift feature points
-        # by ~1e-3, which the exponential in the reward magnifies. Full float32 it is.
-        torch.backends.cudnn.allow_tf32 = False
-        torch.backends.cuda.matmul.allow_tf32 = False
-        return torch.device("cuda")
-    return torch.device("cpu")
 
 
 class Registry:
@@ -204,17 +129,72 @@ class Registry:
                 raise ServiceError(503, f"model {name!r} has no active version yet")
             return active
         served = state.loaded.get(version)
-        if served is not None:
+        if served is None:
+            served = self._load_pinned(state, version)
+        served.last_pinned = time.monotonic()
+        return served
+
+    def needs_load(self, name: str | None, version: int | None) -> bool:
+        """Whether `resolve(name, version)` may load a version (slow: callers on an event loop use a thread)."""
+        state = self._states.get(name or self.default_name() or "")
+        return version is not None and state is not None and version not in state.loaded
+
+    def _load_pinned(self, state: ModelState, version: int) -> ServedVersion:
+        """Load a pinned version that is present but not loaded, into a free or idle slot."""
+        name = state.name
+        with self._lock:
+            served = state.loaded.get(version)  # loaded by another request while this one waited
+            if served is not None:
+                return served
+            if version in state.refused:
+                raise ServiceError(
+                    409, f"version {version} of {name!r} was refused: {state.refused[version]}"
+                )
+            if version not in list_versions(self.settings.repo, name):
+                raise ServiceError(404, f"model {name!r} has no version {version}")
+            victim = self._room_for_pin(state, version)
+            # Not marked seen: a new version pinned before the poller saw it is still activated by it.
+            served = self._load(state, version)
+            if served is None:
+                raise ServiceError(
+                    409, f"version {version} of {name!r} was refused: {state.refused[version]}"
+                )
+            if victim is not None:
+                del state.loaded[victim.version]
+            state.loaded[version] = served
+            self.metrics.loaded_versions.labels(name).set(len(state.loaded))
+            log.info(
+                "%s: loaded version %d for pinned requests%s",
+                name,
+                version,
+                f" (unloaded version {victim.version})" if victim else "",
+            )
             return served
-        if version in state.refused:
-            raise ServiceError(409, f"version {version} of {name!r} was refused: {state.refused[version]}")
-        if version in list_versions(self.settings.repo, name):
+
+    def _room_for_pin(self, state: ModelState, version: int) -> ServedVersion | None:
+        """The version to unload for a pinned load (None: a slot is free); 409/503 if there is no room."""
+        keep = self.settings.keep_versions
+        if len(state.loaded) < keep:
+            return None
+        others = [v for v in state.loaded.values() if v is not state.active]
+        if not others:
             raise ServiceError(
                 409,
-                f"version {version} of {name!r} is not loaded (loaded: {sorted(state.loaded)}); "
-                f"POST /v1/models/{name}/activate to load it",
+                f"version {version} of {state.name!r} is not loaded and keep_versions={keep} keeps only "
+                "the active version: pin the active one, or raise keep_versions",
             )
-        raise ServiceError(404, f"model {name!r} has no version {version}")
+        victim = min(others, key=lambda v: v.last_pinned)  # ties: the oldest activation
+        idle = time.monotonic() - victim.last_pinned
+        if idle < self.settings.pin_idle_s:
+            busy = sorted(v.version for v in others)
+            raise ServiceError(
+                503,
+                f"version {version} of {state.name!r} is not loaded and no slot is free: keep_versions={keep} "
+                f"holds the active version {state.active.version if state.active else None} and versions "
+                f"{busy}, pinned by requests in the last {self.settings.pin_idle_s:g} s (pin_idle_s); "
+                "retry later, or raise keep_versions",
+            )
+        return victim
 
     def describe(self, name: str) -> dict[str, Any]:
         state = self._states.get(name)
@@ -224,6 +204,9 @@ class Registry:
         versions = []
         for v in sorted(set(present) | set(state.loaded) | set(state.refused)):
             served = state.loaded.get(v)
+            manifest = served.manifest.model_dump(mode="json") if served else None
+            if manifest is None and v in present and v not in state.refused:
+                manifest = self._manifest_on_disk(name, v)
             versions.append(
                 {
                     "version": v,
@@ -232,10 +215,18 @@ class Registry:
                     "active": state.active is not None and state.active.version == v,
                     "refused": state.refused.get(v),
                     "precision": served.precision if served else None,
-                    "manifest": served.manifest.model_dump(mode="json") if served else None,
+                    "manifest": manifest,
                 }
             )
         return {"name": name, "active": state.active.version if state.active else None, "versions": versions}
+
+    def _manifest_on_disk(self, name: str, version: int) -> dict[str, Any] | None:
+        # Unverified (the weights are checked at load), but it tells a client the image size to
+        # render at before its first pinned request loads the version.
+        try:
+            return read_manifest(version_path(self.settings.repo, name, version)).model_dump(mode="json")
+        except CheckpointError:
+            return None
 
     # ------------------------------------------------------------ writes
 
@@ -253,7 +244,7 @@ class Registry:
                 for version in sorted(new, reverse=True):
                     if state.active is not None and version < state.active.version:
                         break
-                    served = self._load(state, version)
+                    served = state.loaded.get(version) or self._load(state, version)  # pinned already?
                     if served is not None:
                         self._switch(state, served)
                         break
@@ -372,9 +363,12 @@ class Registry:
         state.loaded[served.version] = served
         state.active = served  # the atomic switch: one reference assignment
         while len(state.loaded) > self.settings.keep_versions:
-            oldest = next(iter(state.loaded))
-            del state.loaded[oldest]
-            log.info("unloaded %s version %d (keeping %d)", state.name, oldest, self.settings.keep_versions)
+            # Versions pinned recently stay (runs use them); ties go by activation order (min is stable).
+            oldest = min((v for v in state.loaded.values() if v is not served), key=lambda v: v.last_pinned)
+            del state.loaded[oldest.version]
+            log.info(
+                "unloaded %s version %d (keeping %d)", state.name, oldest.version, self.settings.keep_versions
+            )
         if previous is not served:
             self.metrics.swaps.labels(state.name).inc()
             log.info(

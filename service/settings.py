@@ -51,7 +51,9 @@ class Settings(BaseSettings):
     bf16_tolerance: float = Field(default=0.08, gt=0)
     """Largest |bf16 - fp32| of any embedding coordinate (in [-1, 1]) on the probe images for a version to run in bf16 (trained encoders measure 0.02-0.06; docs/benchmarks.md)."""
     keep_versions: int = Field(default=2, ge=1)
-    """Versions kept loaded per model (the active one included), for instant rollback."""
+    """Versions kept loaded per model (the active one included), for instant rollback and pinned requests."""
+    pin_idle_s: float = Field(default=30.0, ge=0)
+    """A version pinned by a request in this many seconds is not unloaded to load another pinned version (that pin gets 503)."""
     poll_interval_s: float = Field(default=5.0, ge=0)
     """How often the repository is checked for new versions (0: only on activate)."""
     goals_db: Path = Path("goals.sqlite")
@@ -73,7 +75,7 @@ class Settings(BaseSettings):
     zenoh_config: Path | None = None
     """Optional Zenoh JSON5 config file; the flags above override it."""
     namespace: str = "dpn"
-    """Zenoh key prefix: <namespace>/embed, <namespace>/reward, <namespace>/models."""
+    """Zenoh key prefix: <namespace>/embed, /reward, /models and /goals/{put,get,list,delete}."""
     zenoh_workers: int = Field(default=8, ge=1)
     """Threads answering Zenoh queries (each waits on the batcher, so several share a batch)."""
     torch_threads: int = Field(default=0, ge=0)

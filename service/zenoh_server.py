@@ -1,4 +1,5 @@
-"""The Zenoh front end: queryables <ns>/embed, <ns>/reward, <ns>/models and a liveliness token.
+"""The Zenoh front end: queryables <ns>/embed, <ns>/reward, <ns>/models, <ns>/goals/{put,get,list,delete}
+and a liveliness token.
 
 Payloads follow docs/wire.md (DPN tensor frames, JSON attachments). Zenoh calls the queryable
 callbacks on its own threads, which must not block; each query is handed to a small pool whose
@@ -29,7 +30,9 @@ from metric.wire import (
     encode_frames,
 )
 from metric.zenoh_config import zenoh_config
+from service import goal_ops
 from service.errors import ServiceError
+from service.goal_ops import check_token
 from service.inference import Inference
 from service.metrics import Metrics
 from service.registry import Registry
@@ -79,6 +82,10 @@ class ZenohServer:
             "embed": self._embed,
             "reward": self._reward,
             "models": self._models,
+            "goals/put": self._goal_put,
+            "goals/get": self._goal_get,
+            "goals/list": self._goal_list,
+            "goals/delete": self._goal_delete,
         }
         for name, handler in handlers.items():
             key = f"{self.ns}/{name}"
@@ -88,7 +95,7 @@ class ZenohServer:
             )
         self.liveliness_key = f"{self.ns}/service/{session.zid()}"
         self._declared.append(session.liveliness().declare_token(self.liveliness_key))
-        log.info("zenoh: serving %s/{embed,reward,models} as %s", self.ns, session.zid())
+        log.info("zenoh: serving %s/{embed,reward,models,goals/*} as %s", self.ns, session.zid())
 
     def stop(self) -> None:
         for entity in reversed(self._declared):
@@ -135,10 +142,12 @@ class ZenohServer:
             payload, encoding, meta = handler(query)
             attachment = encode_attachment(meta) if meta is not None else None
             query.reply(key, payload, encoding=zenoh.Encoding(encoding), attachment=attachment)
-        except (ServiceError, WireError) as exc:
-            status = exc.status if isinstance(exc, ServiceError) else 400
-            detail = exc.detail if isinstance(exc, ServiceError) else str(exc)
-            self._reply_err(query, status, detail)
+        except ServiceError as exc:
+            status = exc.status
+            self._reply_err(query, status, exc.detail, exc.fields)
+        except WireError as exc:
+            status = 400
+            self._reply_err(query, status, str(exc))
         except Exception as exc:  # a reply must always come back, or the querier waits for its timeout
             status = 500
             log.exception("zenoh %s failed", key)
@@ -151,12 +160,18 @@ class ZenohServer:
             self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - start)
 
     @staticmethod
-    def _reply_err(query: zenoh.Query, status: int, detail: str) -> None:
-        body = json.dumps({"status": status, "detail": detail}).encode()
+    def _reply_err(
+        query: zenoh.Query, status: int, detail: str, fields: dict[str, Any] | None = None
+    ) -> None:
+        body = json.dumps({**(fields or {}), "status": status, "detail": detail}).encode()
         try:
             query.reply_err(body, encoding=zenoh.Encoding(JSON_MEDIA_TYPE))
         except zenoh.ZError:
             log.warning("zenoh: could not send reply_err (%s)", detail)
+
+    @staticmethod
+    def _meta(query: zenoh.Query) -> dict[str, Any]:
+        return decode_attachment(query.attachment.to_bytes() if query.attachment is not None else None)
 
     @staticmethod
     def _request(query: zenoh.Query) -> tuple[list[np.ndarray], dict[str, Any]]:
@@ -168,15 +183,14 @@ class ZenohServer:
             raise
         except (ValueError, OverflowError) as exc:  # dims whose product overflows int64 (metric.wire)
             raise ServiceError(400, f"frame shape is impossibly large ({exc})") from exc
-        meta = decode_attachment(query.attachment.to_bytes() if query.attachment is not None else None)
-        return frames, meta
+        return frames, ZenohServer._meta(query)
 
     def _embed(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
         frames, meta = self._request(query)
         if len(frames) != 1:
             raise ServiceError(400, f"embed takes one frame (uint8 [N, H, W, 3]), got {len(frames)}")
         model, version = _pin(meta)
-        job = self.inference.start_embed(frames[0], model, version)
+        job = self.inference.start_embed(frames[0], self.registry.resolve(model, version))
         embeddings = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
         served = job.served
         return encode_frames(embeddings), FRAME_MEDIA_TYPE, {"model": served.name, "version": served.version}
@@ -192,9 +206,9 @@ class ZenohServer:
         if goal_id is not None and not isinstance(goal_id, str):
             raise ServiceError(400, "attachment field 'goal_id' must be a string")
         goal_image = frames[1] if len(frames) == 2 else None
-        job = self.inference.start_reward(frames[0], model, version, goal_id=goal_id, goal_image=goal_image)
+        served = self.registry.resolve(model, version)
+        job = self.inference.start_reward(frames[0], served, goal_id=goal_id, goal_image=goal_image)
         rewards, distances = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
-        served = job.served
         return (
             encode_frames(rewards, distances),
             FRAME_MEDIA_TYPE,
@@ -210,5 +224,42 @@ class ZenohServer:
             body = {
                 "default": self.registry.default_name(),
                 "models": [self.registry.describe(n) for n in names],
+                "max_batch": self.settings.max_batch,
             }
         return json.dumps(body).encode(), JSON_MEDIA_TYPE, None
+
+    # ------------------------------------------------------------ goals (same rules as /v1/goals)
+
+    def _goal_id(self, meta: dict[str, Any], write: bool) -> str:
+        goal_id = meta.get("goal_id")
+        if not isinstance(goal_id, str):
+            raise ServiceError(400, "attachment field 'goal_id' (a string) is required")
+        if write and self.settings.admin_goal_writes:
+            token = meta.get("token")
+            check_token(
+                self.settings,
+                token if isinstance(token, str) else None,
+                "attachment field 'token': the server sets admin_goal_writes",
+            )
+        return goal_id
+
+    def _goal_put(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        frames, meta = self._request(query)
+        goal_id = self._goal_id(meta, write=True)
+        if len(frames) != 1:
+            raise ServiceError(400, f"goals/put takes one frame (uint8 [H, W, 3]), got {len(frames)}")
+        goal = goal_ops.put_goal(self.registry, self.metrics, goal_id, frames[0])
+        return json.dumps(goal_ops.goal_dict(goal)).encode(), JSON_MEDIA_TYPE, None
+
+    def _goal_get(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        goal = goal_ops.get_goal(self.registry, self._goal_id(self._meta(query), write=False))
+        return encode_frames(goal.image), FRAME_MEDIA_TYPE, goal_ops.goal_dict(goal)
+
+    def _goal_list(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        body = {"goals": [goal_ops.goal_dict(g) for g in self.registry.goals.all()]}
+        return json.dumps(body).encode(), JSON_MEDIA_TYPE, None
+
+    def _goal_delete(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
+        goal_id = self._goal_id(self._meta(query), write=True)
+        goal = goal_ops.delete_goal(self.registry, self.metrics, goal_id)
+        return json.dumps(goal_ops.goal_dict(goal)).encode(), JSON_MEDIA_TYPE, None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import secrets
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
@@ -14,6 +13,7 @@ from pydantic import BaseModel, ValidationError
 from metric.wire import NPY_MEDIA_TYPE, WireError, decode_npy, decode_png, decode_png_batch, encode_npy
 from service.api.schemas import ErrorBody
 from service.errors import ServiceError
+from service.goal_ops import check_token
 from service.goals import GoalStore
 from service.inference import Inference
 from service.metrics import Metrics
@@ -34,7 +34,9 @@ class Service:
     inference: Inference
 
 
-def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> Service:
+    # async on purpose: FastAPI runs a plain-def dependency in its thread pool, which cost every
+    # request a thread hand-off (about 0.5 ms here; bench/rl.py).
     service: Service = request.app.state.service
     return service
 
@@ -42,19 +44,24 @@ def get_service(request: Request) -> Service:
 ServiceDep = Annotated[Service, Depends(get_service)]
 
 
-def require_admin(request: Request, service: ServiceDep) -> None:
+async def require_admin(request: Request, service: ServiceDep) -> None:
     """401 unless the request carries `Authorization: Bearer <admin_token>`."""
-    token = service.settings.admin_token
-    if token is None:
-        raise ServiceError(401, "admin calls are disabled: the server has no DPN_ADMIN_TOKEN")
     scheme, _, given = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not given:
-        raise ServiceError(401, "this call needs an 'Authorization: Bearer <token>' header")
-    if not secrets.compare_digest(given.strip().encode(), token.get_secret_value().encode()):
-        raise ServiceError(401, "the bearer token is wrong")
+    check_token(
+        service.settings,
+        given if scheme.lower() == "bearer" else None,
+        "an 'Authorization: Bearer <token>' header",
+    )
 
 
 AdminDep = Depends(require_admin)
+
+
+async def resolve(service: Service, model: str | None, version: int | None) -> ServedVersion:
+    """The version a request runs on; a pinned version that must be loaded first is loaded off the loop."""
+    if service.registry.needs_load(model, version):
+        return await to_thread.run_sync(service.registry.resolve, model, version)
+    return service.registry.resolve(model, version)
 
 
 def body_kind(request: Request) -> str:
@@ -90,7 +97,11 @@ def parse_npy(raw: bytes, what: str = "body") -> np.ndarray:
 async def decode_pngs(texts: list[str], what: str, max_batch: int) -> np.ndarray:
     """Base64 PNGs -> uint8 [N, H, W, 3], decoded in a worker thread (it is CPU work)."""
     if len(texts) > max_batch:
-        raise ServiceError(413, f"batch of {len(texts)} images is over max_batch {max_batch}; split it")
+        raise ServiceError(
+            413,
+            f"batch of {len(texts)} images is over max_batch {max_batch}; split it",
+            {"max_batch": max_batch},
+        )
     try:
         return await to_thread.run_sync(decode_png_batch, texts, what)
     except WireError as exc:
@@ -152,8 +163,9 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     for code, text in {
         400: "bad image (size, dtype, shape, undecodable PNG)",
         404: "unknown model, version or goal",
-        409: "pinned version not loaded, or refused",
-        413: "body over max_body_bytes, or batch over max_batch",
+        409: "pinned version refused at load, or keep_versions=1 leaves no slot for it",
+        413: "body over max_body_bytes, or batch over max_batch (the body then has max_batch)",
         422: "JSON field missing or of the wrong type",
+        503: "overloaded, no version loaded yet, or no slot free for a pinned version (retry)",
     }.items()
 }

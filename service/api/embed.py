@@ -17,6 +17,7 @@ from service.api.deps import (
     parse_json,
     parse_npy,
     reply,
+    resolve,
 )
 from service.api.schemas import EmbedRequest, EmbedResponse
 
@@ -46,7 +47,7 @@ async def embed(
         model, version = body.model or model, body.version or version
     else:
         images = parse_npy(raw)
-    job = service.inference.start_embed(images, model, version)
+    job = service.inference.start_embed(images, await resolve(service, model, version))
     embeddings = job.finish(await asyncio.wrap_future(job.future))
     result = EmbedResponse(embeddings=embeddings.tolist(), model=job.served.name, version=job.served.version)
     return reply(request, response, job.served, result, embeddings)

@@ -17,6 +17,7 @@ async def list_models(service: ServiceDep) -> ModelList:
     registry = service.registry
     return ModelList(
         default=registry.default_name(),
+        max_batch=service.settings.max_batch,
         models=[
             ModelInfo.model_validate(registry.describe(n)) for n in registry.names() if registry.state(n)
         ],

@@ -19,6 +19,7 @@ from service.api.deps import (
     parse_json,
     parse_npy,
     reply,
+    resolve,
 )
 from service.api.schemas import RewardRequest, RewardResponse
 from service.errors import ServiceError
@@ -65,7 +66,9 @@ async def reward(
                     400, "goal_in_batch needs an [N+1, H, W, 3] array: N images, then the goal"
                 )
             images, goal_image = images[:-1], images[-1]
-    job = service.inference.start_reward(images, model, version, goal_id=goal_id, goal_image=goal_image)
+    job = service.inference.start_reward(
+        images, await resolve(service, model, version), goal_id=goal_id, goal_image=goal_image
+    )
     rewards, distances = job.finish(await asyncio.wrap_future(job.future))
     result = RewardResponse(
         rewards=rewards.tolist(),

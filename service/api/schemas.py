@@ -14,7 +14,9 @@ class Pin(BaseModel):
 
     model: str | None = Field(default=None, description="model name (default: the server's first model)")
     version: int | None = Field(
-        default=None, ge=1, description="pin a loaded version (default: the active one)"
+        default=None,
+        ge=1,
+        description="pin a version present in the repository (loaded on demand; default: the active one)",
     )
 
 
@@ -74,7 +76,9 @@ class VersionInfo(BaseModel):
     active: bool
     refused: str | None = Field(description="why it was refused at its last load, if it was")
     precision: str | None = Field(default=None, description="fp32 or bf16 (autocast), when loaded")
-    manifest: dict[str, Any] | None = Field(description="its manifest.json, when loaded")
+    manifest: dict[str, Any] | None = Field(
+        description="its manifest.json: verified when loaded, else as read from the repository (null if refused)"
+    )
 
 
 class ModelInfo(BaseModel):
@@ -86,6 +90,7 @@ class ModelInfo(BaseModel):
 class ModelList(BaseModel):
     default: str | None
     models: list[ModelInfo]
+    max_batch: int = Field(description="the most images one embed or reward request may carry")
 
 
 class Health(BaseModel):
@@ -99,3 +104,6 @@ class Readiness(BaseModel):
 
 class ErrorBody(BaseModel):
     detail: str
+    max_batch: int | None = Field(
+        default=None, description="on a 413 for too many images: the most one request may carry"
+    )

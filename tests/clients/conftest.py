@@ -1,42 +1,19 @@
-"""Fixtures of the client tests: the real service (HTTP and Zenoh) on a small model repository.
-
-The server, repository and reference computations come from the service tests' helpers, so both
-suites exercise one and the same way of running the service.
-"""
+"""Fixtures of the client tests: the real service (HTTP and Zenoh) on a small model repository."""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import httpx
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parents[1] / "service"))
+sys.path.insert(0, str(Path(__file__).parent))
 
-from service_helpers import TOKEN, Server, free_port, make_repo, running, settings_for, wait_until
-
-NAMESPACE = "test/clients"
-
-
-class Service(NamedTuple):
-    server: Server
-    repo: Path
-    endpoint: str  # the service's Zenoh listen endpoint
-    namespace: str
-
-    @property
-    def url(self) -> str:
-        return self.server.url
-
-
-def start(repo: Path, **overrides: Any) -> Any:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    values: dict[str, Any] = {"zenoh": True, "zenoh_listen": [endpoint], "namespace": NAMESPACE}
-    values.update(overrides)
-    return running(settings_for(repo, **values)), endpoint
+from client_helpers import NAMESPACE, Service, start
+from service_helpers import make_repo, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +39,3 @@ def zclient(service: Service) -> Iterator[Any]:
         yield client
     finally:
         client.close()
-
-
-__all__ = ["TOKEN", "Service"]

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import start
+from client_helpers import start
 from service_helpers import MODEL, free_port, make_repo
 from stable_baselines3.common.callbacks import BaseCallback
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from conftest import TOKEN, Service, start
+from client_helpers import TOKEN, Service, start
 from PIL import Image
 from service_helpers import MODEL, direct_embeddings, free_port, images, make_repo
 
@@ -77,6 +77,36 @@ def test_errors_are_typed_and_carry_the_service_message(
     # Checked before sending: the same words the service would use.
     with pytest.raises(BadRequest, match="must be uint8"):
         client.embed(np.zeros((1, 32, 32, 3), np.float32))
+
+
+def test_goals_are_shared_between_zenoh_and_http(service: Service, zclient: Any) -> None:
+    http = RewardClient(service.url, model=MODEL)
+    batch, goal, other = images(3, seed=5), images(1, seed=6)[0], images(1, seed=7)[0]
+    active = zclient.active_version()
+    info = zclient.put_goal("from-zenoh", goal)
+    assert (info.goal_id, info.height, info.width) == ("from-zenoh", 32, 32)
+    np.testing.assert_allclose(
+        http.reward(batch, goal_id="from-zenoh").rewards,
+        reference(service.repo, active, batch, goal)[0],
+        rtol=1e-4,
+    )
+    np.testing.assert_array_equal(http.goal_image("from-zenoh"), goal)
+    http.put_goal("from-http", other)
+    np.testing.assert_array_equal(zclient.goal_image("from-http"), other)
+    assert {"from-zenoh", "from-http"} <= {g.goal_id for g in zclient.goals()}
+    np.testing.assert_allclose(
+        zclient.reward(batch, goal_id="from-http").rewards,
+        reference(service.repo, active, batch, other)[0],
+        rtol=1e-4,
+    )
+    assert zclient.delete_goal("from-zenoh").goal_id == "from-zenoh"
+    with pytest.raises(NotFound, match="from-zenoh"):
+        http.reward(batch, goal_id="from-zenoh")
+    with pytest.raises(NotFound, match="unknown goal_id"):
+        zclient.delete_goal("from-zenoh")
+    with pytest.raises(BadRequest, match="invalid"):
+        zclient.put_goal("bad id!", goal)
+    http.close()
 
 
 def test_admin_calls_need_the_token(service: Service) -> None:

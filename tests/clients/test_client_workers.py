@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from conftest import Service
+from client_helpers import Service
 from service_helpers import MODEL, free_port
 
 from clients.envs import make_vec_env, register_goal

@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import TOKEN, Service, start
+from client_helpers import TOKEN, Service, start
 from service_helpers import MODEL, free_port, make_repo
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback

@@ -17,6 +17,7 @@ from service_helpers import (
     direct_embeddings,
     images,
     make_repo,
+    pngs,
     running,
     settings_for,
     wait_until,
@@ -115,8 +116,15 @@ def test_kept_versions_and_eviction(swap_server: Server) -> None:
         info = client.get(f"/v1/models/{MODEL}").json()
         loaded = [v["version"] for v in info["versions"] if v["loaded"]]
         assert info["active"] == 1 and sorted(loaded) == [1, 3]  # keep_versions=2: active + the previous
-        r = client.post("/v1/embed", json={"images": [encode_png(images(1)[0])], "version": 2})
-        assert r.status_code == 409 and "not loaded" in r.json()["detail"]
+        # A pin to the unloaded 2 loads it into the slot of 3 (no request pinned 3); 1 stays active.
+        batch = images(1)
+        r = client.post("/v1/embed", json={"images": pngs(batch), "version": 2})
+        assert r.status_code == 200 and r.json()["version"] == 2, r.text
+        np.testing.assert_allclose(
+            r.json()["embeddings"], direct_embeddings(swap_server.settings.repo, 2, batch), atol=1e-5
+        )
+        info = client.get(f"/v1/models/{MODEL}").json()
+        assert info["active"] == 1 and sorted(v["version"] for v in info["versions"] if v["loaded"]) == [1, 2]
 
 
 def test_a_new_version_in_the_repository_is_polled_and_activated(swap_server: Server) -> None:

@@ -88,10 +88,17 @@ def test_pinning_a_loaded_version(server: Server, client: httpx.Client) -> None:
     assert r.headers["X-Model-Version"] == "2"
 
 
-def test_pinning_a_version_not_loaded_is_409_and_an_absent_one_404(client: httpx.Client) -> None:
-    r = client.post("/v1/embed", json={"images": pngs(images(1)), "version": 1})
-    assert r.status_code == 409
-    assert "version 1" in r.json()["detail"] and "not loaded" in r.json()["detail"]
+def test_pinning_a_present_version_loads_it_and_an_absent_one_is_404(
+    server: Server, client: httpx.Client
+) -> None:
+    # Only the newest (2) is loaded at start; a pin to 1, present in the repository, loads it.
+    batch = images(1, seed=4)
+    r = client.post("/v1/embed", json={"images": pngs(batch), "version": 1})
+    assert r.status_code == 200 and r.json()["version"] == 1, r.text
+    np.testing.assert_allclose(
+        r.json()["embeddings"], direct_embeddings(server.settings.repo, 1, batch), atol=1e-5
+    )
+    assert client.get("/readyz").json()["active"] == {MODEL: 2}  # loaded, not activated
     r = client.post("/v1/embed", json={"images": pngs(images(1)), "version": 99})
     assert r.status_code == 404 and "no version 99" in r.json()["detail"]
     r = client.post("/v1/embed", json={"images": pngs(images(1)), "model": "nope"})
@@ -168,7 +175,10 @@ def test_models_list_and_get(client: httpx.Client) -> None:
     by_version = {v["version"]: v for v in model["versions"]}
     assert by_version[2]["loaded"] and by_version[2]["active"] and by_version[2]["present"]
     assert by_version[2]["manifest"]["weights_sha256"]
-    assert not by_version[1]["loaded"] and by_version[1]["manifest"] is None
+    # Loaded or not (an earlier test pinned it), a present version shows its manifest.
+    assert by_version[1]["present"] and by_version[1]["manifest"]["weights_sha256"]
+    assert by_version[1]["manifest"]["weights_sha256"] != by_version[2]["manifest"]["weights_sha256"]
+    assert body["max_batch"] == 16
     assert client.get(f"/v1/models/{MODEL}").json() == model
     assert client.get("/v1/models/nope").status_code == 404
 

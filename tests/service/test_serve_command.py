@@ -67,3 +67,11 @@ def test_a_bad_setting_is_named(monkeypatch: pytest.MonkeyPatch, capsys: pytest.
     assert serve.main([]) == 2
     out = capsys.readouterr().out
     assert "max_batch" in out and "DPN_MAX_BATCH" in out
+
+
+def test_every_setting_is_in_the_docs_table() -> None:
+    from service.settings import Settings
+
+    table = (Path(__file__).parents[2] / "docs" / "service.md").read_text()
+    missing = [name for name in Settings.model_fields if f"| `DPN_{name.upper()}` |" not in table]
+    assert not missing, f"docs/service.md's settings table lacks {missing}"

@@ -83,8 +83,10 @@ def test_zenoh_embed_matches_http_and_a_direct_pass(zserver: tuple[Server, Any])
     assert meta == {"model": MODEL, "version": 2}
     assert embeddings.dtype == np.float32 and embeddings.shape == (3, 16)
     np.testing.assert_allclose(embeddings, direct_embeddings(server.settings.repo, 2, batch), atol=1e-5)
-    # Pinned to a version that is not loaded: the same 409 as over HTTP.
-    assert err(query(session, f"{NS}/embed", encode_frames(batch), {"version": 1}))["status"] == 409
+    # Pinned to a version present but not loaded: loaded on demand, as over HTTP.
+    (embeddings,), meta = ok(query(session, f"{NS}/embed", encode_frames(batch), {"version": 1}))
+    assert meta == {"model": MODEL, "version": 1}
+    np.testing.assert_allclose(embeddings, direct_embeddings(server.settings.repo, 1, batch), atol=1e-5)
 
 
 def test_zenoh_reward_with_goal_image_and_goal_id(zserver: tuple[Server, Any]) -> None:

@@ -1,0 +1,98 @@
+"""`ServedVersion`: one loaded, verified encoder version as requests use it; device and probe helpers."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+from metric.checkpoint import Manifest
+from service.goals import Goal
+
+
+class ServedVersion:
+    """One loaded, verified encoder version and the goal embeddings it computed."""
+
+    def __init__(
+        self,
+        name: str,
+        version: int,
+        encoder: nn.Module,
+        manifest: Manifest,
+        device: torch.device,
+        precision: str = "fp32",
+    ) -> None:
+        self.name = name
+        self.version = version
+        self.encoder = encoder
+        self.manifest = manifest
+        self.device = device
+        self.precision = precision  # "fp32" or "bf16" (autocast); the registry decides at load
+        self.image_size = manifest.input.image_size
+        self.loaded_at = time.time()
+        self._goal_cache: dict[str, tuple[int, np.ndarray]] = {}
+        self.bf16_error: float | None = None  # max |bf16 - fp32| on the probe images, if measured
+        # time.monotonic() of the last request that pinned this version (0: never). A version pinned
+        # recently is not unloaded to make room for another pinned one (registry._room_for_pin).
+        self.last_pinned = 0.0
+
+    def forward(self, images: np.ndarray, precision: str | None = None) -> np.ndarray:
+        """uint8 [N, S, S, 3] -> float32 embeddings [N, D]; called from the batcher's worker thread."""
+        if not images.flags.writeable:
+            images = images.copy()  # torch refuses to wrap read-only memory (np.frombuffer of a body)
+        bf16 = (precision or self.precision) == "bf16"
+        with (
+            torch.inference_mode(),
+            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16),
+        ):
+            batch = torch.from_numpy(images).to(self.device, non_blocking=True)
+            return self.encoder(batch).float().cpu().numpy()
+
+    def goal_embedding(self, goal: Goal) -> np.ndarray | None:
+        cached = self._goal_cache.get(goal.goal_id)
+        return cached[1] if cached is not None and cached[0] == goal.revision else None
+
+    def cache_goal(self, goal: Goal, embedding: np.ndarray) -> None:
+        embedding = np.array(embedding, dtype=np.float32)
+        embedding.setflags(write=False)
+        self._goal_cache[goal.goal_id] = (goal.revision, embedding)
+
+    def forget_goal(self, goal_id: str) -> None:
+        self._goal_cache.pop(goal_id, None)
+
+    def embed_goals(self, goals: list[Goal], chunk: int) -> int:
+        """Embed every goal of this version's image size, `chunk` at a time; returns how many."""
+        fitting = [g for g in goals if g.image.shape[:2] == (self.image_size, self.image_size)]
+        for start in range(0, len(fitting), chunk):
+            part = fitting[start : start + chunk]
+            embeddings = self.forward(np.stack([g.image for g in part]))
+            for goal, embedding in zip(part, embeddings, strict=True):
+                self.cache_goal(goal, embedding)
+        return len(fitting)
+
+
+def bf16_probe_images(size: int, count: int = 8, seed: int = 0) -> np.ndarray:
+    """Images with structure (smooth colour fields with a few bright blobs), like rendered scenes."""
+    rng = np.random.default_rng(seed)
+    ys, xs = np.mgrid[0:size, 0:size] / size
+    out = np.empty((count, size, size, 3), np.uint8)
+    for i in range(count):
+        base = rng.uniform(0, 255, 3) * (1 - 0.5 * ys[..., None]) + rng.uniform(-60, 60, 3) * xs[..., None]
+        for _ in range(3):
+            cy, cx, r = rng.uniform(0.1, 0.9), rng.uniform(0.1, 0.9), rng.uniform(0.04, 0.15)
+            blob = ((ys - cy) ** 2 + (xs - cx) ** 2) < r * r
+            base[blob] = rng.uniform(0, 255, 3)
+        out[i] = np.clip(base, 0, 255).astype(np.uint8)
+    return out
+
+
+def pick_device(setting: str) -> torch.device:
+    if setting == "cuda" or (setting == "auto" and torch.cuda.is_available()):
+        # A reward must not depend on the card it ran on: TF32 convolutions shift feature points
+        # by ~1e-3, which the exponential in the reward magnifies. Full float32 it is.
+        torch.backends.cudnn.allow_tf32 = False
+        torch.backends.cuda.matmul.allow_tf32 = False
+        return torch.device("cuda")
+    return torch.device("cpu")
