@@ -1,8 +1,10 @@
-"""`dpn demo`: the main job end to end on small embedded defaults.
+"""`dpn demo`: the whole job end to end on a small embedded configuration (`make demo`).
 
-Stages run in order and each is skipped when its output is already there, so an interrupted demo
-resumes where it stopped. Later stages (train, serve, SAC with remote reward, report) are added as
-the parts that run them land.
+It is `dpn experiment` on reacher with two metrics (DPN and pixel distance), the `cpu` training
+preset at a small budget, two tasks and one seed, and the oracle reference: collect -> train ->
+serve on loopback -> SAC with rewards from the service over Zenoh -> the results table. Sized to
+finish in well under 20 minutes on 2 cores; every stage is skipped when its output is already
+there, so an interrupted demo resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -10,51 +12,60 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
 
 @dataclasses.dataclass
 class DemoConfig:
-    """Collect a small reacher dataset with random actions and report what was written."""
+    """Run a small reacher experiment end to end (DPN vs pixel distance) and print its table."""
 
     out: Path = Path("demo")
-    """Folder for everything the demo writes (dataset, models, runs)."""
-    episodes: int = 200
+    """Folder for everything the demo writes (dataset, models, service, runs, results)."""
+    methods: str = "dpn,pixel"
+    """Comma-separated metrics (dpn, inverse, vae, pixel)."""
+    tasks: str = "0,3"
+    """Comma-separated reacher tasks."""
+    seeds: str = "0"
+    """Comma-separated SAC seeds."""
+    episodes: int = 500
     """Random-interaction episodes to collect."""
     size: int = 48
     """Image size of the collected frames."""
-    workers: int = 2
-    """Collection processes."""
-    seed: int = 0
-    """Seed of the whole demo."""
+    train_steps: int = 1500
+    """Optimiser steps of the DPN training (cpu preset)."""
+    rl_steps: int = 5000
+    """Env steps per SAC run."""
+    eval_every: int = 1000
+    """Env steps between evaluations of the SAC policies."""
+    transport: Literal["zenoh", "http"] = "zenoh"
+    """How SAC runs get their rewards from the service."""
+    jobs: int = 0
+    """Parallel subprocesses (0: the number of cores)."""
 
 
-def _stage(title: str) -> None:
-    print(f"\n== {title} ==", flush=True)
+def experiment_args(cfg: DemoConfig) -> list[str]:
+    return [
+        "--env", "reacher", "--methods", cfg.methods, "--tasks", cfg.tasks, "--seeds", cfg.seeds,
+        "--preset", "cpu", "--episodes", str(cfg.episodes), "--size", str(cfg.size),
+        "--train-steps", str(cfg.train_steps), "--rl-steps", str(cfg.rl_steps),
+        "--eval-every", str(cfg.eval_every), "--transport", cfg.transport, "--jobs", str(cfg.jobs),
+        "--out", str(cfg.out),
+    ]  # fmt: skip
 
 
 def main(argv: list[str]) -> int:
     cfg = tyro.cli(DemoConfig, args=argv, prog="dpn demo")
-    from sim import collect
-    from sim.dataset import Dataset, DatasetError
+    from dpn import experiment
 
+    args = experiment_args(cfg)
+    print("dpn demo = dpn experiment " + " ".join(args), flush=True)
     start = time.perf_counter()
-    data = cfg.out / "data" / "reacher"
-    _stage(f"1. collect random interaction -> {data}")
-    try:
-        Dataset.open(data)
-        print(f"reusing the dataset already at {data}")
-    except DatasetError:
-        args = ["--env", "reacher", "--episodes", str(cfg.episodes), "--size", str(cfg.size)]
-        args += ["--workers", str(cfg.workers), "--seed", str(cfg.seed), "--out", str(data), "--overwrite"]
-        code = collect.main(args)
-        if code:
-            return code
-    manifest = Dataset.open(data).manifest
-    print(
-        f"dataset: {manifest['episodes']} episodes x {manifest['length']} steps, "
-        f"{manifest['image_size']}x{manifest['image_size']} frames, {len(manifest['shards'])} shards"
-    )
-    print(f"\ndemo finished in {time.perf_counter() - start:.1f} s; outputs under {cfg.out}/")
-    return 0
+    code = experiment.main(args)
+    if code == 0:
+        print(
+            f"demo finished in {(time.perf_counter() - start) / 60:.1f} min; table: {cfg.out / 'results.md'}, "
+            f"plots: {cfg.out / 'distance_vs_steps.png'}, {cfg.out / 'metric_along_trajectory.png'}"
+        )
+    return code

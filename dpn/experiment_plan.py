@@ -1,0 +1,307 @@
+"""What `dpn experiment` runs: its configuration, the SAC runs it plans, and a pool of subprocesses.
+
+Every stage's work is a subprocess (`dpn collect`, `dpn train`, `dpn serve`, one SAC run each), so
+independent jobs run in parallel on separate cores with one torch thread each, a crash stays in its
+own log, and an interrupted experiment leaves per-run files that the next invocation checks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, NamedTuple
+
+ORACLE = "oracle"
+LEARNED_METHODS = ("dpn", "inverse", "vae", "pixel")
+DONE = "done.json"
+SPEC = "spec.json"
+PROGRESS = "progress.txt"
+
+# Dataset defaults per preset (episodes, image side): tiny for tests, cpu for what trains on 2 cores in
+# minutes (the trainer's measurements use 1500 episodes at 48 px), paper for the paper's appendix.
+PRESET_DATA: dict[str, tuple[int | None, int]] = {"tiny": (16, 32), "cpu": (1500, 48), "paper": (None, 64)}
+
+
+class UsageError(Exception):
+    """Bad input to `dpn experiment`: printed as one line naming the option, exit code 2."""
+
+
+@dataclass
+class ExperimentConfig:
+    """Collect, train every method, serve them, run SAC on the served rewards and report true distances."""
+
+    env: str = "reacher"
+    """Environment name (as `dpn collect --env` and `dpn rl --env` take it)."""
+    methods: str = "dpn,inverse,vae,pixel"
+    """Comma-separated metrics to train, serve and run SAC on (dpn, inverse, vae, pixel)."""
+    oracle: bool = True
+    """Add the `oracle` row: SAC on the env's own true-distance reward, the ceiling for every metric."""
+    tasks: str = "0,1,2"
+    """Comma-separated fixed task indices; each task's goal image is registered on the service."""
+    seeds: str = "0,1,2"
+    """Comma-separated SAC seeds, run for every task and method."""
+    preset: Literal["tiny", "cpu", "paper"] = "cpu"
+    """Training preset of `dpn train` (and the dataset size unless --episodes/--size are given)."""
+    train_steps: int | None = None
+    """Optimiser steps per trained method (default: the preset's)."""
+    train_seed: int = 0
+    """Seed of every `dpn train`."""
+    data: Path | None = None
+    """Use this existing dataset instead of collecting one under <out>/data."""
+    episodes: int | None = None
+    """Random-interaction episodes to collect (default: tiny 16, cpu 1500, paper the env's default)."""
+    size: int | None = None
+    """Image side of the collected frames (default: tiny 32, cpu 48, paper 64)."""
+    length: int | None = None
+    """Random actions per collected episode (default: the env's)."""
+    data_seed: int = 0
+    """Seed of the collected dataset."""
+    rl_steps: int = 20_000
+    """Env steps of every SAC run."""
+    transport: Literal["zenoh", "http"] = "zenoh"
+    """How SAC runs get their rewards from the service."""
+    learning_starts: int = 100
+    """Random steps before SAC's first update (SB3's default: 100)."""
+    train_freq: int = 1
+    """SAC updates every this many env steps (SB3's default: 1); the same for every method."""
+    gradient_steps: int = 1
+    """Gradient steps per SAC update (SB3's default: 1); the same for every method."""
+    eval_every: int = 1000
+    """Env steps between the deterministic evaluations that make the distance-vs-steps curves."""
+    eval_episodes: int = 4
+    """Deterministic evaluation episodes per evaluation (their final true distance is averaged)."""
+    jobs: int = 0
+    """Parallel subprocesses (training and SAC runs), one torch thread each (0: the number of cores)."""
+    progress_every_s: float = 30.0
+    """Seconds between progress lines (runs done, running, ETA)."""
+    out: Path = Path("runs/experiment")
+    """Output folder: data/, models/, train/, service/, runs/, results.md, results.json, plots."""
+
+
+def parse_list(text: str, option: str, cast: Callable[[str], Any] = str) -> list[Any]:
+    items = [item.strip() for item in text.split(",") if item.strip()]
+    if not items:
+        raise UsageError(f"{option}: give at least one comma-separated value, got {text!r}")
+    try:
+        values = [cast(item) for item in items]
+    except ValueError as exc:
+        raise UsageError(f"{option}: {text!r} is not a comma-separated list of {cast.__name__}") from exc
+    if len(set(values)) != len(values):
+        raise UsageError(f"{option}: {text!r} repeats a value")
+    return values
+
+
+class Plan(NamedTuple):
+    methods: list[str]  # learned metrics to train and serve
+    tasks: list[int]
+    seeds: list[int]
+    rows: list[str]  # methods plus "oracle": the rows of the results table
+    episodes: int | None
+    size: int
+    jobs: int
+
+
+def make_plan(cfg: ExperimentConfig) -> Plan:
+    methods = parse_list(cfg.methods, "--methods")
+    unknown = [m for m in methods if m not in LEARNED_METHODS]
+    if unknown:
+        raise UsageError(f"--methods: unknown {unknown} (choose from {', '.join(LEARNED_METHODS)})")
+    tasks = parse_list(cfg.tasks, "--tasks", int)
+    seeds = parse_list(cfg.seeds, "--seeds", int)
+    if any(t < 0 for t in tasks):
+        raise UsageError(f"--tasks: task indices are >= 0, got {tasks}")
+    for option in ("rl_steps", "train_freq", "eval_every", "eval_episodes"):
+        if getattr(cfg, option) < 1:
+            raise UsageError(f"--{option.replace('_', '-')}: must be >= 1, got {getattr(cfg, option)}")
+    for option in ("learning_starts", "gradient_steps", "jobs"):
+        if getattr(cfg, option) < 0:
+            raise UsageError(f"--{option.replace('_', '-')}: must be >= 0, got {getattr(cfg, option)}")
+    if cfg.train_steps is not None and cfg.train_steps < 1:
+        raise UsageError(f"--train-steps: must be >= 1, got {cfg.train_steps}")
+    if cfg.data is not None and not cfg.data.is_dir():
+        raise UsageError(f"--data: {cfg.data} is not a dataset folder")
+    default_episodes, default_size = PRESET_DATA[cfg.preset]
+    jobs = cfg.jobs or os.cpu_count() or 1
+    rows = [*methods, ORACLE] if cfg.oracle else list(methods)
+    return Plan(methods, tasks, seeds, rows, cfg.episodes or default_episodes, cfg.size or default_size, jobs)
+
+
+class Run(NamedTuple):
+    """One SAC run: a row of the table (a method or the oracle) on one task with one seed."""
+
+    method: str
+    task: int
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.method}/task{self.task}/seed{self.seed}"
+
+    def folder(self, out: Path) -> Path:
+        return out / "runs" / self.method / f"task{self.task}" / f"seed{self.seed}"
+
+
+def planned_runs(plan: Plan) -> list[Run]:
+    """Seeds outermost, methods innermost: partial results compare every method on the same runs."""
+    return [Run(m, t, s) for s in plan.seeds for t in plan.tasks for m in plan.rows]
+
+
+def run_is_done(folder: Path, spec: dict[str, Any]) -> bool:
+    """A run counts as done when its marker holds the same spec (the transport aside: same rewards)."""
+    try:
+        done = json.loads((folder / DONE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return bool(_without_transport(done.get("spec", {})) == _without_transport(spec))
+
+
+def _without_transport(spec: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in spec.items() if k not in ("transport", "reward", "zenoh_connect")}
+
+
+def write_json(path: Path, value: Any) -> None:
+    """Write JSON atomically, so an interrupted experiment never leaves half a file behind."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(value, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def last_csv_value(path: Path, column: str) -> float:
+    """The `column` of the last row of a CSV that is being appended to (0 when there is none yet)."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return 0.0
+    if len(lines) < 2:
+        return 0.0
+    header = lines[0].split(",")
+    for line in reversed(lines[1:]):
+        cells = line.split(",")
+        if len(cells) == len(header):
+            try:
+                return float(cells[header.index(column)])
+            except ValueError:
+                return 0.0
+    return 0.0
+
+
+def read_progress(path: Path) -> float:
+    """Env steps a running SAC run has done, from the file its Progress callback rewrites."""
+    try:
+        return float(path.read_text())
+    except (OSError, ValueError):
+        return 0.0
+
+
+def child_env() -> dict[str, str]:
+    """Environment of every subprocess: one BLAS/OpenMP thread, since each owns at most one core."""
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return env
+
+
+def dpn_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "dpn", *args]
+
+
+@dataclass
+class Job:
+    """One subprocess of a stage; `progress` says how many of its `total` units (steps) are done."""
+
+    name: str
+    command: list[str]
+    log: Path
+    total: float
+    progress: Callable[[], float]
+    started: float = 0.0
+    seconds: float = 0.0
+    returncode: int | None = None
+    process: subprocess.Popen[bytes] | None = dataclasses.field(default=None, repr=False)
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    return (
+        f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+        if seconds >= 3600
+        else f"{seconds // 60}m{seconds % 60:02d}s"
+    )
+
+
+class JobPool:
+    """Runs jobs `width` at a time and prints which started, which ended and the stage's ETA."""
+
+    def __init__(self, stage: str, width: int, progress_every_s: float, say: Callable[[str], None] = print):
+        self.stage, self.width, self.every, self.say = stage, max(1, width), progress_every_s, say
+
+    def run(self, jobs: Sequence[Job], on_done: Callable[[Job], str] | None = None) -> list[Job]:
+        """Run every job; returns them with return codes. On Ctrl-C the running ones are terminated."""
+        waiting, running, finished = list(jobs), [], []  # type: ignore[var-annotated]
+        total = sum(j.total for j in jobs)
+        started = time.monotonic()
+        last_report = started
+        try:
+            while waiting or running:
+                while waiting and len(running) < self.width:
+                    job = waiting.pop(0)
+                    job.log.parent.mkdir(parents=True, exist_ok=True)
+                    with open(job.log, "ab") as log:
+                        job.process = subprocess.Popen(
+                            job.command, stdout=log, stderr=subprocess.STDOUT, env=child_env()
+                        )
+                    job.started = time.monotonic()
+                    running.append(job)
+                    self.say(f"[{self.stage}] start {job.name} (log: {job.log})")
+                time.sleep(0.2)
+                for job in [j for j in running if j.process is not None and j.process.poll() is not None]:
+                    assert job.process is not None
+                    job.returncode, job.seconds = job.process.returncode, time.monotonic() - job.started
+                    running.remove(job)
+                    finished.append(job)
+                    note = on_done(job) if (on_done and job.returncode == 0) else ""
+                    status = (
+                        "done" if job.returncode == 0 else f"FAILED (exit {job.returncode}; see {job.log})"
+                    )
+                    self.say(
+                        f"[{self.stage}] {status} {job.name} in {_duration(job.seconds)} {note}".rstrip()
+                        + f" ({len(finished)}/{len(jobs)})"
+                    )
+                now = time.monotonic()
+                if running and now - last_report >= self.every:
+                    last_report = now
+                    self.say(self._status(finished, running, waiting, total, now - started))
+        except BaseException:
+            for job in running:
+                if job.process is not None and job.process.poll() is None:
+                    job.process.terminate()
+            for job in running:
+                if job.process is not None:
+                    try:
+                        job.process.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        job.process.kill()
+            raise
+        return finished
+
+    def _status(
+        self, finished: list[Job], running: list[Job], waiting: list[Job], total: float, elapsed: float
+    ) -> str:
+        done_units = sum(j.total for j in finished) + sum(min(j.progress(), j.total) for j in running)
+        rate = done_units / elapsed if elapsed > 0 else 0.0
+        eta = (total - done_units) / rate if rate > 0 else math.inf
+        parts = ", ".join(f"{j.name} {j.progress():.0f}/{j.total:.0f}" for j in running)
+        return (
+            f"[{self.stage}] {len(finished)} done, {len(running)} running ({parts}), {len(waiting)} waiting; "
+            f"elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
+        )

@@ -1,0 +1,148 @@
+"""`dpn experiment` end to end at tiny scale: every stage, both transports, resume, numbers traced to runs.
+
+Two invocations share one output folder. The first trains dpn and runs SAC over Zenoh (dpn and the
+oracle); the second adds pixel over HTTP: the dataset and the dpn model are reused, the finished runs
+are skipped and only the pixel run is new. Everything is real: `dpn collect`, `dpn train`, `dpn serve`
+and SAC subprocesses.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dpn.experiment import main
+from dpn.experiment_report import TABLE_COLUMN, eval_curve, normalise
+
+pytestmark = pytest.mark.timeout(240)
+
+TINY = [
+    "--env", "reacher", "--preset", "tiny", "--tasks", "0", "--seeds", "0", "--episodes", "12",
+    "--size", "32", "--train-steps", "10", "--rl-steps", "150", "--learning-starts", "50",
+    "--eval-every", "50", "--eval-episodes", "1", "--jobs", "2", "--progress-every-s", "5",
+]  # fmt: skip
+EPISODE_STEPS = 50  # dpn/Reacher-v0's time limit
+
+
+def first_table(markdown: str) -> list[list[str]]:
+    """The body rows of the first Markdown table, as lists of stripped cells."""
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    body = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        body.append([cell.strip() for cell in line.strip("|").split("|")])
+    return body
+
+
+class Outcome:
+    def __init__(self, out: Path, codes: list[int], marks: dict[Path, int]) -> None:
+        self.out, self.codes, self.marks_after_first = out, codes, marks
+        self.results: dict[str, Any] = json.loads((out / "results.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def outcome(tmp_path_factory: pytest.TempPathFactory) -> Outcome:
+    out = tmp_path_factory.mktemp("experiment") / "exp"
+    first = main([*TINY, "--methods", "dpn", "--transport", "zenoh", "--out", str(out)])
+    marks = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("done.json")}
+    second = main([*TINY, "--methods", "dpn,pixel", "--transport", "http", "--out", str(out)])
+    return Outcome(out, [first, second], marks)
+
+
+def test_every_stage_wrote_its_outputs(outcome: Outcome) -> None:
+    out = outcome.out
+    assert outcome.codes == [0, 0]
+    assert json.loads((out / "data" / "reacher" / "dataset.json").read_text())["episodes"] == 12
+    for method in ("dpn", "pixel"):
+        assert (out / "models" / method / "1" / "encoder.safetensors").is_file()
+    for png in ("distance_vs_steps.png", "metric_along_trajectory.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (out / "results.md").read_text()
+    assert f"| method | {TABLE_COLUMN} |" in table
+    assert [row[0] for row in first_table(table)] == ["dpn", "pixel", "oracle"]
+    assert set(outcome.results["methods"]) == {"dpn", "pixel", "oracle"}
+    assert outcome.results["sac"]["train_freq"] == 1 and outcome.results["sac"]["gradient_steps"] == 1
+
+
+def test_resume_reuses_data_and_models_and_skips_finished_runs(outcome: Outcome) -> None:
+    out = outcome.out
+    assert sorted(p.name for p in (out / "models" / "dpn").iterdir()) == ["1"]  # reused, not retrained
+    assert len(outcome.marks_after_first) == 2  # dpn and oracle
+    for marker, mtime in outcome.marks_after_first.items():
+        assert marker.stat().st_mtime_ns == mtime, f"{marker} was run again"
+    second = json.loads((out / "timings.json").read_text())[-1]["stages"]
+    assert second["collect"]["reused"] is True
+    assert second["train"]["reused"] == ["dpn"] and second["train"]["trained"] == ["train pixel"]
+    assert second["sac"]["ran"] == 1
+
+
+def test_rewards_came_over_each_transport(outcome: Outcome) -> None:
+    transports = {r["method"]: r["transport"] for r in outcome.results["runs"]}
+    assert transports == {"dpn": "zenoh", "pixel": "http", "oracle": "env"}
+    for method in ("dpn", "pixel", "oracle"):
+        with open(outcome.out / "runs" / method / "task0" / "seed0" / "train.csv", newline="") as fh:
+            returns = [float(row["return"]) for row in csv.DictReader(fh)]
+        assert len(returns) == 150 // EPISODE_STEPS
+        if method == "oracle":  # the env's reward, -distance, is above -1 at every step
+            assert all(r > -EPISODE_STEPS for r in returns)
+        else:  # the service's reward, -exp(distance), is at most -1 at every step
+            assert all(r <= -EPISODE_STEPS for r in returns)
+
+
+def test_every_number_traces_to_a_run(outcome: Outcome) -> None:
+    out, results = outcome.out, outcome.results
+    table = (out / "results.md").read_text()
+    for record in results["runs"]:
+        steps, distances = eval_curve(out / record["eval_csv"])
+        done = json.loads((out / record["done_json"]).read_text())
+        assert record["curve"] == {"env_steps": steps, "true_distance": distances}
+        assert steps == [50, 100, 150]
+        assert record["final_true_distance"] == distances[-1] == done["result"]["final_goal_distance"]
+        assert done["spec"]["steps"] == record["steps"] == 150
+    for method, summary in results["methods"].items():
+        finals = [r["final_true_distance"] for r in results["runs"] if r["method"] == method]
+        assert summary["runs"] == len(finals) == 1
+        assert math.isclose(summary["final_true_distance_mean"], float(np.mean(finals)))
+        assert summary["final_true_distance_sem"] is None  # one run: no standard error
+        assert f"| {method} | {summary['final_true_distance_mean']:.4f} ± n/a | 1 |" in table
+        curves = [r["curve"]["true_distance"] for r in results["runs"] if r["method"] == method]
+        assert np.allclose(summary["curve"]["mean"], np.mean(curves, axis=0))
+        plotted = results["metric_along_trajectory"][method]
+        measured = [json.loads((out / f).read_text()) for f in plotted["rollouts"]]
+        assert set(plotted["normalised_mean"]) == {"true distance", "dpn", "pixel"}
+        assert np.allclose(
+            plotted["normalised_mean"]["true distance"], normalise(np.array(measured[0]["true_distance"]))
+        )
+        assert np.allclose(
+            plotted["normalised_mean"]["dpn"], normalise(np.array(measured[0]["distances"]["dpn"]))
+        )
+        assert len(measured[0]["true_distance"]) == EPISODE_STEPS + 1
+
+
+def test_bad_input_names_the_option(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--methods", "dpn,frobnicate", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--methods" in err and "frobnicate" in err and "Traceback" not in err
+    assert main(["--tasks", "0,x", "--out", str(tmp_path)]) == 2
+    assert "--tasks" in capsys.readouterr().err
+
+
+def test_demo_is_a_small_cpu_experiment_of_dpn_against_pixel() -> None:
+    import tyro
+
+    from dpn.demo import DemoConfig, experiment_args
+    from dpn.experiment_plan import ExperimentConfig, make_plan
+
+    cfg = tyro.cli(ExperimentConfig, args=experiment_args(DemoConfig()))
+    plan = make_plan(cfg)
+    assert cfg.preset == "cpu" and cfg.env == "reacher" and cfg.oracle
+    assert {"dpn", "pixel"} <= set(plan.methods) and plan.rows[-1] == "oracle"
+    assert len(plan.tasks) * len(plan.seeds) * len(plan.rows) <= 6  # sized for 2 cores in < 20 min
