@@ -32,7 +32,7 @@ def tiny(**changes: object) -> TrainConfig:
     """The tiny preset, narrower still: these tests check mechanics, not learning speed."""
     base = PRESETS["tiny"]
     encoder = dataclasses.replace(base.encoder, image_size=SIZE, channels=(8, 8, 8, 8))
-    config = dataclasses.replace(base, encoder=encoder, n_plan_steps=5)
+    config = dataclasses.replace(base, encoder=encoder, n_plan_steps=5, state_dim=4)
     return dataclasses.replace(config, **changes)  # type: ignore[arg-type]
 
 
@@ -68,7 +68,7 @@ def test_encoder_learns_only_through_the_second_order_path(reacher: Path) -> Non
     model.zero_grad(set_to_none=True)
     x_start, x_goal = model.encode_pair(batch)
     z0 = torch.zeros(batch.actions.shape[0], 1, model.config.latent_action_dim)
-    plan = model.plan(x_start, x_goal, z0, create_graph=False)
+    plan = model.plan(x_start, x_goal, z0, create_graph=False, state=batch.state_start)
     model.action_nll(batch.actions, model.decoder(plan.z)).mean().backward()
     assert all(p.grad is None for p in model.encoder.parameters())
 
@@ -78,7 +78,9 @@ def test_planner_lowers_the_plan_loss(reacher: Path) -> None:
     model = DPN(tiny(n_plan_steps=10), action_dim=2, horizon=3)
     batch = batch_of(reacher, horizon=3)
     x_start, x_goal = model.encode_pair(batch)
-    plan = model.plan(x_start.detach(), x_goal.detach(), torch.zeros(16, 3, 2), create_graph=False)
+    plan = model.plan(
+        x_start.detach(), x_goal.detach(), torch.zeros(16, 3, 2), create_graph=False, state=batch.state_start
+    )
     assert plan.z.shape == (16, 3, 2)
     assert float(plan.loss_after) < float(plan.loss_before)
 
@@ -90,7 +92,7 @@ def test_posterior_start_and_kl(reacher: Path) -> None:
     loss, terms = model.loss(batch)
     assert terms["kl"] > 0 and np.isfinite(float(loss.detach()))
     _, log_std = model.posterior(batch.actions)
-    assert float(log_std.min()) >= -1.0
+    assert float(log_std.min().detach()) >= -1.0
     metrics = model.validate(batch)
     assert {"action_mse_d0", "action_mse_d1", "action_mse_noplan_d0", "plan_before", "feature_std"} <= set(
         metrics

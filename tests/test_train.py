@@ -148,7 +148,7 @@ def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.
     """Fails if DPN collapses to predicting the mean action again (seed 0, 600 steps; ~45 s on one core).
 
     The mean over action dims must fall below 0.8 of the floor: a collapsed run sits at ~1.0 in
-    every dim. At this budget the shoulder is learned (~0.2) and the elbow not yet (~1.0).
+    every dim. At this budget the shoulder is learned (0.23) and the elbow not yet (1.05).
     """
     torch.set_num_threads(1)
     data = tmp_path_factory.mktemp("learn") / "reacher"

@@ -53,6 +53,8 @@ class DPN(Method):
         self.encoder = build_encoder(config.encoder)
         self.action_dim, self.horizon = action_dim, horizon
         x_dim, z_dim, act = config.encoder.latent_dim, config.latent_action_dim, config.mlp_activation
+        if config.join_state and config.state_dim < 1:
+            raise ValueError("join_state needs state_dim >= 1 (dpn train sets it from the dataset)")
         self.state_dim = config.state_dim if config.join_state else 0
         self.dynamics = mlp(x_dim + z_dim + self.state_dim, config.hidden, x_dim, act)
         if config.residual_dynamics:
@@ -152,10 +154,15 @@ class DPN(Method):
 
     def validate(self, batch: Batch) -> dict[str, float]:
         """Plans from the prior mean z' = 0: at test time q(z|a) has no actions to look at."""
-        x_start, x_goal = self.encode_pair(batch)
+        with torch.no_grad():  # also when a caller forgets: only the planner below needs grads
+            x_start, x_goal = self.encode_pair(batch)
         z0 = torch.zeros(*batch.actions.shape[:2], self.config.latent_action_dim, device=batch.actions.device)
         with torch.enable_grad():
-            plan = self.plan(x_start.detach(), x_goal.detach(), z0, create_graph=False, state=batch.state_start)
+            plan = self.plan(x_start, x_goal, z0, create_graph=False, state=batch.state_start)
+        with torch.no_grad():
+            return self._validation_metrics(batch, x_start, plan, z0)
+
+    def _validation_metrics(self, batch: Batch, x_start: Tensor, plan: Plan, z0: Tensor) -> dict[str, float]:
         predicted = self.decoder(plan.z.detach())
         unplanned = self.decoder(z0)
         mean, log_std = self.posterior(batch.actions)

@@ -38,7 +38,10 @@ STATE_TENSORS = "state.safetensors"
 STATE_JSON = "state.json"
 FLOOR_RATIO_WARN = 0.9
 # Fields that may differ between a run and its --resume: they say how far and where, not what.
-RESUME_FREE_FIELDS = {"steps", "resume", "device", "threads", "val_every", "log_every", "save_every"}
+RESUME_FREE_FIELDS = {
+    *("steps", "resume", "device", "threads", "repo", "name", "out"),
+    *("val_every", "log_every", "save_every", "floor_warn_fraction"),
+}
 
 
 class UsageError(Exception):
