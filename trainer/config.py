@@ -36,7 +36,9 @@ class TrainConfig:
     out: Path | None = None
     """Run folder for logs and the training state (default: runs/<name>)."""
     seed: int = 0
-    """Seeds the initial weights, the segment sampling and the train/validation split."""
+    """Seeds the initial weights and the segment sampling."""
+    split_seed: int = 0
+    """Seeds the train/validation split by episode (kept apart from --seed so every seed holds out the same episodes)."""
     resume: bool = False
     """Continue from the training state in the run folder."""
     device: str = "auto"

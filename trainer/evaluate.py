@@ -288,7 +288,11 @@ def _split(dataset: Dataset, cfg: EvalConfig, models: Sequence[LoadedModel]) -> 
     """Held-out episodes: the split the (first) model was trained with unless given explicitly."""
     trained = next((m.manifest.training_config for m in models if m.manifest.training_config), {})
     fraction = cfg.val_fraction if cfg.val_fraction is not None else float(trained.get("val_fraction", 0.1))
-    split_seed = cfg.split_seed if cfg.split_seed is not None else int(trained.get("seed", 0))
+    split_seed = (
+        cfg.split_seed
+        if cfg.split_seed is not None
+        else int(trained.get("split_seed", trained.get("seed", 0)))
+    )
     try:
         _, val = dataset.split(fraction, split_seed)
     except ValueError as exc:

@@ -236,7 +236,7 @@ def train(config: TrainConfig, log: Any = print) -> Manifest:
     try:
         dataset = Dataset.open(config.data or "")
         episodes = dataset.load()
-        train_idx, val_idx = dataset.split(config.val_fraction, config.seed)
+        train_idx, val_idx = dataset.split(config.val_fraction, config.split_seed)
     except (DatasetError, ValueError) as exc:
         raise UsageError(f"--data: {exc}") from exc
     size = int(episodes["images"].shape[2])
