@@ -12,7 +12,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from clients.results import GoalInfo, ModelInfo
 from clients.wrappers import FrameInInfo
 
-ENVS = {"reacher": "dpn/Reacher-v0"}
+# Every env takes a `task` (None: random per reset), renders frames and has `goal_image()` and
+# `info["goal_distance"]` (metres), which is all `dpn rl` needs.
+ENVS = {"reacher": "dpn/Reacher-v0", "pusher": "dpn/Pusher-v0", "rope": "dpn/Rope-v0"}
 DEFAULT_IMAGE_SIZE = 64
 
 
@@ -54,7 +56,7 @@ def make_vec_env(name: str, task: int | None, image_size: int, n_envs: int, rend
 
 
 def goal_image(name: str, task: int, image_size: int) -> np.ndarray:
-    """The goal frame of a fixed task: the arm at rest with its fingertip on the target."""
+    """The goal frame of a fixed task (reacher: the arm at rest with its fingertip on the target)."""
     env = make_env(name, task, image_size, render=True)
     try:
         env.reset(seed=0)

@@ -6,7 +6,8 @@ buffer, in a ring of the buffer's shape (`buffer_size x n_envs x H x W x 3` uint
 at 64x64, so size the buffer to what memory allows). SB3 calls the callback after `env.step` and before
 the transition is stored, so when the wrapper reports a new version the rows in the buffer are all from
 the old one: they are re-rewarded with the new version (pinned, in chunks of `chunk` images), and the
-new step's own reward, already from the new version, is stored after them.
+new step's own reward, already from the new version, is stored after them. Relabelled rewards go
+through the wrapper's reward transform (`paper` or `neg-distance`), like the rewards it steps with.
 """
 
 from __future__ import annotations
@@ -66,11 +67,10 @@ class ReplayRelabeler(BaseCallback):
         rows = buffer.buffer_size if buffer.full else buffer.pos
         if rows:
             flat = self.frames[:rows].reshape(-1, *self.frames.shape[2:])
+            # The wrapper's own transform: relabelled rows must be on the scale of the new ones.
             rewards = np.concatenate(
                 [
-                    self.wrapper.client.reward(
-                        flat[i : i + self.chunk], goal_id=self.wrapper.goal_id, version=version
-                    ).rewards
+                    self.wrapper.rewards_for(flat[i : i + self.chunk], version)
                     for i in range(0, len(flat), self.chunk)
                 ]
             )

@@ -4,7 +4,12 @@ The policy sees the env's own observation (joint angles and speeds); only the re
 metric, computed on rendered frames against the task's goal image. Progress is judged by the env's
 *true* `goal_distance`, never by the learned reward: every finished training episode goes to
 `train.csv`, periodic deterministic evaluation episodes (local envs, no service calls) to `eval.csv`
-and TensorBoard, and the final evaluation to `result.json`.
+and TensorBoard (both CSVs are flushed row by row, for whoever watches a run), and the final
+evaluation to `result.json`.
+
+`--reward-transform`: the service replies with the paper's reward, -exp(Huber distance), and the
+distance; `paper` trains on the former, `neg-distance` on -distance (see clients/wrappers.py for why:
+the exponential of a DPN's distances, ~8-13, is too large a reward for SAC). The oracle ignores it.
 """
 
 from __future__ import annotations
@@ -12,8 +17,9 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,7 +34,7 @@ from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.sim_worker import Config as WorkerConfig
 from clients.worker_vec_env import WorkerVecEnv, local_workers, zenoh_workers
-from clients.wrappers import EnvRewardVecEnv, ServiceRewardVecEnv
+from clients.wrappers import EnvRewardVecEnv, NegDistanceVecEnv, RewardTransform, ServiceRewardVecEnv
 
 log = logging.getLogger("clients.sac")
 
@@ -38,7 +44,7 @@ class Config:
     """Train SB3 SAC with rewards from the DPN reward service and log the true goal distance."""
 
     env: str = "reacher"
-    """Environment: reacher."""
+    """Environment: reacher, pusher or rope (see clients.envs.ENVS)."""
     task: int = 0
     """Fixed task (target) index; its goal image is registered on the service."""
     reward: str = "http://127.0.0.1:8000"
@@ -49,6 +55,8 @@ class Config:
     """Pin this version (default: pin the version active at start)."""
     follow_active: bool = False
     """Follow the active version instead; on a change, relabel the replay buffer (in-learner envs only)."""
+    reward_transform: RewardTransform = "paper"
+    """SAC's reward from each reply: 'paper' (-exp(distance), as served) or 'neg-distance' (-distance)."""
     steps: int = 20_000
     """Env steps to train for (summed over envs)."""
     n_envs: int = 1
@@ -67,6 +75,10 @@ class Config:
     """Seed of SAC and the envs."""
     learning_starts: int = 100
     """Random steps before SAC's first update (SB3's default)."""
+    train_freq: int = 1
+    """SAC updates every this many env steps (per env; SB3's default: 1)."""
+    gradient_steps: int = 1
+    """Gradient steps per SAC update (SB3's default: 1; -1: as many as env steps collected)."""
     buffer_size: int = 1_000_000
     """Replay buffer transitions (SB3's default; with --follow-active each also keeps a frame)."""
     eval_every: int = 1_000
@@ -84,9 +96,11 @@ class Config:
 class Evaluation(BaseCallback):
     """Every `every` steps: deterministic episodes on local envs; logs their final true goal distance."""
 
-    def __init__(self, config: Config, writer: Any, versions: Any) -> None:
+    def __init__(
+        self, config: Config, writer: Any, versions: Any, flush: Callable[[], None] = lambda: None
+    ) -> None:
         super().__init__()
-        self.every, self.writer, self.versions = config.eval_every, writer, versions
+        self.every, self.writer, self.versions, self.flush = config.eval_every, writer, versions, flush
         self.envs = make_vec_env(config.env, config.task, 64, config.eval_episodes, render=False)
         self.seed = config.seed + 10_000
         self.next_at = self.every
@@ -110,6 +124,7 @@ class Evaluation(BaseCallback):
         }
         self.results.append(row)
         self.writer.writerow(row)
+        self.flush()
         self.logger.record("eval/final_goal_distance", row["final_goal_distance"])
         log.info(
             "eval at %d steps: final goal distance %.4f m", self.num_timesteps, row["final_goal_distance"]
@@ -126,9 +141,9 @@ class Evaluation(BaseCallback):
 class EpisodeLog(BaseCallback):
     """Every finished training episode: its final true goal distance, return and model version."""
 
-    def __init__(self, writer: Any) -> None:
+    def __init__(self, writer: Any, flush: Callable[[], None] = lambda: None) -> None:
         super().__init__()
-        self.writer = writer
+        self.writer, self.flush = writer, flush
         self.returns: np.ndarray | None = None
         self.episodes = 0
 
@@ -152,6 +167,8 @@ class EpisodeLog(BaseCallback):
             self.logger.record("train/final_goal_distance", info["goal_distance"])
             self.returns[i] = 0.0
             self.episodes += 1
+        if dones.any():
+            self.flush()
         return True
 
 
@@ -193,6 +210,9 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
         )
         venv = WorkerVecEnv(links)
         venv.pin(pinned)
+        if config.reward != "env" and config.reward_transform == "neg-distance":
+            # The workers send the paper's reward and the distance; the learner picks.
+            return NegDistanceVecEnv(venv), None
         return venv, None
     if oracle:
         return EnvRewardVecEnv(make_vec_env(config.env, config.task, 64, config.n_envs, render=False)), None
@@ -204,13 +224,36 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
         goal_id,
         version=pinned,
         follow_active=config.follow_active,
+        transform=config.reward_transform,
     )
     return wrapper, wrapper
+
+
+def check_config(config: Config) -> None:
+    """Bad settings as one ValueError naming the flag (before anything starts)."""
+    from clients.envs import ENVS
+
+    if config.env not in ENVS and config.env not in ENVS.values():
+        raise ValueError(f"--env: {config.env!r} is unknown; use one of {', '.join(ENVS)}")
+    for flag, value, low in (
+        ("--steps", config.steps, 1),
+        ("--n-envs", config.n_envs, 1),
+        ("--train-freq", config.train_freq, 1),
+        ("--eval-every", config.eval_every, 1),
+        ("--eval-episodes", config.eval_episodes, 1),
+        ("--learning-starts", config.learning_starts, 0),
+    ):
+        if value < low:
+            raise ValueError(f"{flag}: must be >= {low}, got {value}")
+    if config.gradient_steps == 0 or config.gradient_steps < -1:
+        raise ValueError(f"--gradient-steps: must be >= 1 or -1, got {config.gradient_steps}")
 
 
 def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
     """Run SAC per `config`; returns (and writes to out/result.json) the final evaluation."""
     import torch
+
+    check_config(config)
 
     torch.set_num_threads(config.torch_threads)
     config.out.mkdir(parents=True, exist_ok=True)
@@ -244,7 +287,7 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
             log_ = getattr(venv, "version_log", None)
             return log_[-1] if log_ else None
 
-        evaluation = Evaluation(config, eval_writer, version)
+        evaluation = Evaluation(config, eval_writer, version, eval_file.flush)
         relabeler = ReplayRelabeler(wrapper) if (wrapper is not None and config.follow_active) else None
         extra = [relabeler] if relabeler is not None else []
         model = SAC(
@@ -252,20 +295,22 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
             venv,
             seed=config.seed,
             learning_starts=config.learning_starts,
+            train_freq=config.train_freq,
+            gradient_steps=config.gradient_steps,
             buffer_size=config.buffer_size,
             tensorboard_log=str(config.out / "tb"),
             verbose=0,
         )
         log.info(
-            "SAC on %s task %d, rewards from %s, %d env steps",
+            "SAC on %s task %d, rewards from %s (%s), %d env steps",
             config.env,
             config.task,
             config.reward,
+            "env reward" if config.reward == "env" else config.reward_transform,
             config.steps,
         )
-        model.learn(
-            config.steps, callback=CallbackList([EpisodeLog(train_writer), evaluation, *extra, *callbacks])
-        )
+        episodes = EpisodeLog(train_writer, train_file.flush)
+        model.learn(config.steps, callback=CallbackList([episodes, evaluation, *extra, *callbacks]))
         final = evaluation.evaluate()
     venv.close()
     evaluation.envs.close()
@@ -275,6 +320,8 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
         "steps": int(model.num_timesteps),
         "seconds": round(time.monotonic() - started, 1),
         "model_version": version(),
+        # None for the oracle: the env's own reward, no transform.
+        "reward_transform": None if config.reward == "env" else config.reward_transform,
         "relabels": [r._asdict() for r in relabeler.relabels] if relabeler else [],
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()},
     }
@@ -290,6 +337,11 @@ def main(argv: list[str]) -> int:
     import tyro
 
     config = tyro.cli(Config, args=argv, prog="dpn rl")
+    try:
+        check_config(config)
+    except ValueError as exc:
+        print(f"dpn rl: error: {exc}", file=sys.stderr)
+        return 2
     config.out.mkdir(parents=True, exist_ok=True)
     logging.basicConfig(
         level=logging.INFO,
@@ -299,6 +351,7 @@ def main(argv: list[str]) -> int:
     result = train(config)
     print(
         f"final true goal distance: {result['final_goal_distance']:.4f} m after {result['steps']} steps "
-        f"(reward model version {result['model_version']}); {config.out / 'result.json'}"
+        f"(reward model version {result['model_version']}, reward {result['reward_transform'] or 'env'}); "
+        f"{config.out / 'result.json'}"
     )
     return 0

@@ -11,13 +11,21 @@ Versions: by default a wrapper pins the version that was active when it was made
 two metrics. With `follow_active=True` it sends unpinned requests; when a reply names a new version the
 wrapper's `on_version_change` hooks run (`clients.relabel.ReplayRelabeler` uses that to recompute the
 replay buffer's rewards). Every step's version is kept in `info["model_version"]` and `version_log`.
+
+Reward transform: every reply carries both the paper's reward, -exp(Huber distance), and the distance
+itself. `transform="paper"` hands the learner the former (faithful to the paper); `"neg-distance"`
+hands it -distance from the same reply. Why both: the exponential is only a usable reward when the
+metric's distances are O(1); a DPN encoder's feature points give distances of ~8-13 between reacher
+frames, i.e. rewards of -3e3..-6e5 per step, on which SAC does not learn (measured with `dpn demo`).
+Whatever the transform, `info["service_reward"]` keeps the paper's reward and `info["dpn_distance"]`
+the distance.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any, Protocol, SupportsFloat
+from typing import Any, Literal, Protocol, SupportsFloat, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -29,6 +37,23 @@ from clients.results import RewardResult
 log = logging.getLogger("clients.wrappers")
 
 IMAGE_KEY = "image"
+DISTANCE_KEY = "dpn_distance"
+
+RewardTransform = Literal["paper", "neg-distance"]
+REWARD_TRANSFORMS: tuple[str, ...] = get_args(RewardTransform)
+
+
+def check_transform(transform: str) -> RewardTransform:
+    if transform not in REWARD_TRANSFORMS:
+        raise ValueError(f"reward transform must be one of {', '.join(REWARD_TRANSFORMS)}, got {transform!r}")
+    return transform  # type: ignore[return-value]
+
+
+def transformed_rewards(result: RewardResult, transform: RewardTransform) -> np.ndarray:
+    """float32 [N]: the learner's rewards from one reply (`paper`: the served reward; else -distance)."""
+    if transform == "paper":
+        return np.asarray(result.rewards, dtype=np.float32)
+    return -np.asarray(result.distances, dtype=np.float32)
 
 
 class RewardSource(Protocol):
@@ -101,7 +126,8 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
     """A gymnasium env whose reward is the service's reward of its rendered frame for `goal_id`.
 
     `info` keeps the env's own reward (`env_reward`), `goal_distance` (from the env) and gains
-    `model_version` and `dpn_distance` (the latent distance behind the reward). One request per step.
+    `model_version`, `service_reward` (the paper's reward) and `dpn_distance` (the latent distance behind
+    it). The returned reward is per `transform` (see the module docstring). One request per step.
     """
 
     def __init__(
@@ -112,11 +138,13 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
         *,
         version: int | None = None,
         follow_active: bool = False,
+        transform: RewardTransform = "paper",
     ) -> None:
         super().__init__(env)
         self.client = client
         self.goal_id = goal_id
         self.versions = VersionTracker(client, version, follow_active)
+        self.transform = check_transform(transform)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, env_reward, terminated, truncated, info = self.env.step(action)
@@ -128,9 +156,10 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
         info.update(
             env_reward=float(env_reward),
             model_version=result.version,
+            service_reward=float(result.rewards[0]),
             dpn_distance=float(result.distances[0]),
         )
-        return obs, float(result.rewards[0]), terminated, truncated, info
+        return obs, float(transformed_rewards(result, self.transform)[0]), terminated, truncated, info
 
 
 class ServiceRewardVecEnv(VecEnvWrapper):
@@ -144,6 +173,7 @@ class ServiceRewardVecEnv(VecEnvWrapper):
         goal_id: registered goal all envs are rewarded against.
         version: pin this version (default: the one active now) ...
         follow_active: ... or follow the active version (then relabel a replay buffer on a change).
+        transform: `paper` (the served reward) or `neg-distance` (-distance from the same reply).
     """
 
     def __init__(
@@ -154,11 +184,13 @@ class ServiceRewardVecEnv(VecEnvWrapper):
         *,
         version: int | None = None,
         follow_active: bool = False,
+        transform: RewardTransform = "paper",
     ) -> None:
         super().__init__(venv)
         self.client = client
         self.goal_id = goal_id
         self.versions = VersionTracker(client, version, follow_active)
+        self.transform = check_transform(transform)
         self.requests = 0
         self.last_images: np.ndarray | None = None  # frames of the last step, uint8 [num_envs, H, W, 3]
 
@@ -194,8 +226,37 @@ class ServiceRewardVecEnv(VecEnvWrapper):
         for i, info in enumerate(infos):
             info["env_reward"] = float(env_rewards[i])
             info["model_version"] = result.version
-            info["dpn_distance"] = float(result.distances[i])
-        return obs, result.rewards.astype(np.float32), dones, infos
+            info["service_reward"] = float(result.rewards[i])
+            info[DISTANCE_KEY] = float(result.distances[i])
+        return obs, transformed_rewards(result, self.transform), dones, infos
+
+    def rewards_for(self, images: np.ndarray, version: int) -> np.ndarray:
+        """This wrapper's rewards (its goal and transform) of `images` under `version`, in one request."""
+        result = self.client.reward(images, goal_id=self.goal_id, version=version)
+        return transformed_rewards(result, self.transform)
+
+
+class NegDistanceVecEnv(VecEnvWrapper):
+    """Rewards = -info["dpn_distance"], for a VecEnv whose service rewards were computed elsewhere.
+
+    Sim workers reward their frames with the paper's reward and send the distance along in info; a
+    learner that wants `neg-distance` wraps its WorkerVecEnv in this (the workers need not know).
+    """
+
+    def reset(self) -> VecEnvObs:
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        try:
+            distances = np.array([info[DISTANCE_KEY] for info in infos], dtype=np.float32)
+        except KeyError:
+            raise ValueError(
+                f"an env's info has no {DISTANCE_KEY!r}: NegDistanceVecEnv needs service-rewarded envs"
+            ) from None
+        for info, reward in zip(infos, rewards, strict=True):
+            info.setdefault("service_reward", float(reward))
+        return obs, -distances, dones, infos
 
 
 class EnvRewardVecEnv(VecEnvWrapper):

@@ -2,7 +2,8 @@
 
 It is `dpn experiment` on reacher with two metrics (DPN and pixel distance), the `cpu` training
 preset at a small budget, two tasks and one seed, and the oracle reference: collect -> train ->
-serve on loopback -> SAC with rewards from the service over Zenoh -> the results table. Sized to
+serve on loopback -> SAC with rewards from the service over Zenoh -> the results table. Unlike
+`dpn experiment`, whose default is the paper's reward, the demo trains SAC on -distance (see below). Sized to
 finish in well under 20 minutes on 2 cores; every stage is skipped when its output is already
 there, so an interrupted demo resumes where it stopped.
 """
@@ -41,6 +42,10 @@ class DemoConfig:
     """Env steps between evaluations of the SAC policies."""
     transport: Literal["zenoh", "http"] = "zenoh"
     """How SAC runs get their rewards from the service."""
+    # Not the paper's -exp(distance): DPN's distances on reacher frames are ~8-13, so -exp gives rewards
+    # of -3e3..-6e5 a step and SAC learns nothing (dpn 0.18 m vs 0.035 m with -distance, oracle 0.02 m).
+    reward_transform: Literal["paper", "neg-distance"] = "neg-distance"
+    """SAC's reward from the service's reply: 'paper' (-exp(distance)) or 'neg-distance' (-distance)."""
     jobs: int = 0
     """Parallel subprocesses (0: the number of cores)."""
 
@@ -50,8 +55,8 @@ def experiment_args(cfg: DemoConfig) -> list[str]:
         "--env", "reacher", "--methods", cfg.methods, "--tasks", cfg.tasks, "--seeds", cfg.seeds,
         "--preset", "cpu", "--episodes", str(cfg.episodes), "--size", str(cfg.size),
         "--train-steps", str(cfg.train_steps), "--rl-steps", str(cfg.rl_steps),
-        "--eval-every", str(cfg.eval_every), "--transport", cfg.transport, "--jobs", str(cfg.jobs),
-        "--out", str(cfg.out),
+        "--eval-every", str(cfg.eval_every), "--transport", cfg.transport,
+        "--reward-transform", cfg.reward_transform, "--jobs", str(cfg.jobs), "--out", str(cfg.out),
     ]  # fmt: skip
 
 

@@ -1,7 +1,7 @@
 """`dpn experiment`: the paper's simulated comparison end to end, through our own service.
 
     dpn experiment --env reacher --methods dpn,inverse,vae,pixel --tasks 0,1,2 --seeds 0,1,2 \
-        --preset cpu --rl-steps 20000 --transport zenoh --out runs/reacher-cpu
+        --preset cpu --rl-steps 20000 --transport zenoh --reward-transform paper --out runs/reacher-cpu
 
 Stages, each visible with its progress and ETA, each skipped when its output is already there:
 1. collect the random dataset (`dpn collect`), or reuse <out>/data/<env> if its manifest matches;
@@ -9,8 +9,9 @@ Stages, each visible with its progress and ETA, each skipped when its output is 
    training config and dataset fingerprint match (an interrupted training resumes);
 3. serve every model on loopback (`dpn serve`, free ports) and register each task's goal image;
 4. run SAC per method x task x seed with rewards from the service over Zenoh or HTTP, plus the
-   `oracle` row on the env's own reward, in parallel processes; a run with a matching done.json is
-   not run again, so an interrupted experiment resumes where it stopped;
+   `oracle` row on the env's own reward, in parallel processes (`--reward-transform`: the learned
+   metrics' SAC reward is the served one, -exp(distance), or -distance from the same reply); a run
+   with a matching done.json is not run again, so an interrupted experiment resumes where it stopped;
 5. measure every metric along each final policy's rollout (through the service), and write
    results.md, results.json, distance_vs_steps.png and metric_along_trajectory.png.
 """
@@ -60,6 +61,7 @@ from dpn.experiment_service import (
 
 # Training-config fields that say where a run lives, not what it learns: ignored when reusing a model.
 LOCATION_FIELDS = {"repo", "out", "name", "data", "threads", "device", "resume"}
+_MISSING = object()
 
 
 class Experiment:
@@ -148,13 +150,17 @@ class Experiment:
         ]  # fmt: skip
         return args + (["--steps", str(cfg.train_steps)] if cfg.train_steps else [])
 
-    def _expected_training(self, method: str, data: Path, image_size: int) -> dict[str, Any]:
-        # The trainer's own parser and serialiser: what `dpn train` will record for these arguments.
+    def _expected_training(self, method: str, data: Path, manifest: dict[str, Any]) -> dict[str, Any]:
+        # The trainer's own parser and serialiser: what `dpn train` will record for these arguments,
+        # with the fields it fills in from the dataset (image size; state size when it joins the state).
         from trainer.train import config_dict, parse_config
 
         config = parse_config(self._train_args(method, data))
-        encoder = dataclasses.replace(config.encoder, image_size=image_size)
-        return config_dict(dataclasses.replace(config, encoder=encoder))
+        encoder = dataclasses.replace(config.encoder, image_size=int(manifest["image_size"]))
+        config = dataclasses.replace(config, encoder=encoder)
+        if getattr(config, "join_state", False):
+            config = dataclasses.replace(config, state_dim=int(manifest["state_dim"]))
+        return config_dict(config)
 
     def train(self, data: Path) -> dict[str, dict[str, Any]]:
         from metric.checkpoint import list_versions, read_manifest, version_path
@@ -163,16 +169,18 @@ class Experiment:
 
         start = self.stage(2, f"train {', '.join(self.plan.methods)} ({self.cfg.preset} preset)")
         dataset = Dataset.open(data)
-        size = int(dataset.manifest["image_size"])
         jobs, reused = [], []
         for method in self.plan.methods:
-            expected = self._expected_training(method, data, size)
+            expected = self._expected_training(method, data, dataset.manifest)
             versions = list_versions(self.repo, method)
             if versions:
                 manifest = read_manifest(version_path(self.repo, method, versions[-1]))
-                same = {k: v for k, v in manifest.training_config.items() if k not in LOCATION_FIELDS} == {
-                    k: v for k, v in expected.items() if k not in LOCATION_FIELDS
-                }
+                # Compared on the config's fields: what the trainer records beyond them (e.g. how many
+                # processes trained it) says how it ran, not what it learns.
+                recorded = manifest.training_config
+                same = all(
+                    recorded.get(k, _MISSING) == v for k, v in expected.items() if k not in LOCATION_FIELDS
+                )
                 if same and manifest.dataset_fingerprint == dataset.fingerprint:
                     self.say(f"reusing {method} version {versions[-1]}: same training config and dataset")
                     reused.append(method)
@@ -236,7 +244,10 @@ class Experiment:
             reward, connect, transport = "zenoh", [service.zenoh_endpoint] if service else [], "zenoh"
         else:
             reward, connect, transport = (service.url if service else ""), [], "http"
-        return {
+        # The transform is part of a learned run's spec (it changes its rewards, so a run made with
+        # another one is not reused); the oracle's spec has none: its reward is the env's either way.
+        transform = {} if run.method == ORACLE else {"reward_transform": cfg.reward_transform}
+        return transform | {
             "env": cfg.env, "task": run.task, "seed": run.seed, "method": run.method,
             "model": model["name"] if model else None, "version": model["version"] if model else None,
             "weights_sha256": model["weights_sha256"] if model else None,
@@ -250,7 +261,9 @@ class Experiment:
         self, runs: list[Run], models: dict[str, dict[str, Any]], service: Service | None, size: int
     ) -> None:
         start = self.stage(
-            4, f"SAC: {len(runs)} runs of {self.cfg.rl_steps} env steps, {self.plan.jobs} at a time"
+            4,
+            f"SAC: {len(runs)} runs of {self.cfg.rl_steps} env steps, {self.plan.jobs} at a time; "
+            f"learned-metric reward: {self.cfg.reward_transform}",
         )
         jobs = []
         for run in runs:

@@ -68,6 +68,9 @@ class ExperimentConfig:
     """Env steps of every SAC run."""
     transport: Literal["zenoh", "http"] = "zenoh"
     """How SAC runs get their rewards from the service."""
+    reward_transform: Literal["paper", "neg-distance"] = "paper"
+    """SAC's reward from the service's reply for every learned metric: 'paper' (-exp(distance), as the
+    paper) or 'neg-distance' (-distance); the oracle keeps the env's reward."""
     learning_starts: int = 100
     """Random steps before SAC's first update (SB3's default: 100)."""
     train_freq: int = 1

@@ -20,6 +20,10 @@ import numpy as np
 from dpn.experiment_plan import DONE, ORACLE, ExperimentConfig, Plan, Run, write_json
 
 TABLE_COLUMN = "final true distance (m)"
+REWARD_WORDS = {
+    "paper": "the served reward -exp(Huber distance), as in the paper",
+    "neg-distance": "-Huber distance from the service's reply (not the paper's -exp)",
+}
 
 
 def eval_curve(path: Path) -> tuple[list[int], list[float]]:
@@ -59,6 +63,7 @@ def run_records(out: Path, runs: Sequence[Run]) -> list[dict[str, Any]]:
             "final_true_distance": done["result"]["final_goal_distance"],
             "steps": done["result"]["steps"], "seconds": done["result"]["seconds"],
             "transport": done["spec"]["transport"], "model_version": done["spec"]["version"],
+            "reward_transform": done["spec"].get("reward_transform"),
             "eval_csv": str((folder / "eval.csv").relative_to(out)),
             "done_json": str((folder / DONE).relative_to(out)),
             "curve": {"env_steps": steps, "true_distance": distances},
@@ -126,6 +131,9 @@ def markdown(
         f"{_count(plan.seeds, 'seed')} ({', '.join(map(str, plan.seeds))}) of the final deterministic "
         f"evaluation ({_count(range(cfg.eval_episodes), 'episode')} each) after {cfg.rl_steps} env steps. "
         "Lower is better.",
+        "",
+        f"Reward of the learned metrics' SAC runs: {REWARD_WORDS[cfg.reward_transform]} "
+        f"(`--reward-transform {cfg.reward_transform}`); `oracle`: the env's reward, -true distance.",
         "",
         f"| method | {TABLE_COLUMN} | runs | model version | steps trained |",
         "|---|---:|---:|---:|---:|",
@@ -228,12 +236,14 @@ def write_report(
     summary = method_summary(plan.rows, records)
     trajectories = trajectory_summary(out, plan.rows, runs)
     config = {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()}
-    sac = {k: getattr(cfg, k) for k in ("rl_steps", "train_freq", "gradient_steps", "learning_starts")}
+    keys = ("rl_steps", "train_freq", "gradient_steps", "learning_starts", "reward_transform")
+    sac = {k: getattr(cfg, k) for k in keys}
     sac |= {"eval_every": cfg.eval_every, "eval_episodes": cfg.eval_episodes,
             "note": "stable-baselines3 SAC defaults otherwise; the same for every method"}  # fmt: skip
     results = {
-        "table_column": TABLE_COLUMN, "config": config, "sac": sac, "dataset": dataset, "models": models,
-        "methods": summary, "runs": records, "metric_along_trajectory": trajectories, "timings": timings,
+        "table_column": TABLE_COLUMN, "reward_transform": cfg.reward_transform, "config": config,
+        "sac": sac, "dataset": dataset, "models": models, "methods": summary, "runs": records,
+        "metric_along_trajectory": trajectories, "timings": timings,
         "timings_every_invocation": _history(out / "timings.json"),
     }  # fmt: skip
     paths = [out / "results.json", out / "results.md", out / "distance_vs_steps.png"]

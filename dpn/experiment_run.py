@@ -1,8 +1,8 @@
 """One SAC run of `dpn experiment`, as a subprocess: `python -m dpn.experiment_run RUN_FOLDER`.
 
 Reads RUN_FOLDER/spec.json, trains SAC with `clients.sac.train` (the same code as `dpn rl`, which
-writes train.csv, eval.csv and result.json there) and adds what the experiment needs on top:
-the SAC update schedule (`train_freq`, `gradient_steps`, the same for every method), a rollout of the
+writes train.csv, eval.csv and result.json there; the spec's update schedule and reward transform are
+its flags) and adds what the experiment needs on top: progress for the ETA, a rollout of the
 final policy (trajectory.npz: its frames, the goal image and the true distance at every step, for the
 metric-along-trajectory plot), and finally done.json, the marker a resumed experiment trusts.
 """
@@ -16,27 +16,10 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from dpn.experiment_plan import DONE, PROGRESS, SPEC, write_json
 
 ROLLOUT_SEED_OFFSET = 20_000  # away from the training (seed) and evaluation (seed + 10000) env seeds
-
-
-class UpdateSchedule(BaseCallback):
-    """Sets SAC's update schedule once training starts (`dpn rl` builds SAC with SB3's defaults)."""
-
-    def __init__(self, train_freq: int, gradient_steps: int) -> None:
-        super().__init__()
-        self.train_freq, self.gradient_steps = train_freq, gradient_steps
-
-    def _on_training_start(self) -> None:
-        model: Any = self.model
-        model.train_freq = TrainFreq(self.train_freq, TrainFrequencyUnit.STEP)
-        model.gradient_steps = self.gradient_steps
-
-    def _on_step(self) -> bool:
-        return True
 
 
 class Progress(BaseCallback):
@@ -108,6 +91,9 @@ def run(folder: Path) -> dict[str, Any]:
         steps=spec["steps"],
         seed=spec["seed"],
         learning_starts=spec["learning_starts"],
+        train_freq=spec["train_freq"],
+        gradient_steps=spec["gradient_steps"],
+        reward_transform=spec.get("reward_transform", "paper"),
         eval_every=spec["eval_every"],
         eval_episodes=spec["eval_episodes"],
         zenoh_connect=list(spec["zenoh_connect"]),
@@ -115,7 +101,6 @@ def run(folder: Path) -> dict[str, Any]:
         out=folder,
     )
     callbacks = [
-        UpdateSchedule(spec["train_freq"], spec["gradient_steps"]),
         Progress(folder / PROGRESS),
         FinalRollout(
             spec["env"], spec["task"], spec["image_size"], spec["seed"] + ROLLOUT_SEED_OFFSET,
@@ -123,7 +108,8 @@ def run(folder: Path) -> dict[str, Any]:
         ),
     ]  # fmt: skip
     result = train(config, callbacks)
-    summary = {k: result[k] for k in ("final_goal_distance", "final_goal_distance_std", "steps", "seconds")}
+    keys = ("final_goal_distance", "final_goal_distance_std", "steps", "seconds", "reward_transform")
+    summary = {k: result[k] for k in keys}
     write_json(folder / DONE, {"spec": spec, "result": {**summary, "model_version": result["model_version"]}})
     return result
 

@@ -1,9 +1,10 @@
 """`dpn experiment` end to end at tiny scale: every stage, both transports, resume, numbers traced to runs.
 
-Two invocations share one output folder. The first trains dpn and runs SAC over Zenoh (dpn and the
-oracle); the second adds pixel over HTTP: the dataset and the dpn model are reused, the finished runs
-are skipped and only the pixel run is new. Everything is real: `dpn collect`, `dpn train`, `dpn serve`
-and SAC subprocesses.
+Two invocations share one output folder. The first trains dpn and runs SAC over Zenoh on the paper's
+reward (dpn and the oracle); the second adds pixel over HTTP with `--reward-transform neg-distance`:
+the dataset and the dpn model are reused, the oracle run is skipped (the transform does not touch
+its reward) and the dpn run is run again (it does). Everything is real: `dpn collect`, `dpn train`,
+`dpn serve` and SAC subprocesses.
 """
 
 from __future__ import annotations
@@ -42,9 +43,15 @@ def first_table(markdown: str) -> list[list[str]]:
     return body
 
 
+def returns(folder: Path) -> list[float]:
+    with open(folder / "train.csv", newline="") as fh:
+        return [float(row["return"]) for row in csv.DictReader(fh)]
+
+
 class Outcome:
-    def __init__(self, out: Path, codes: list[int], marks: dict[Path, int]) -> None:
+    def __init__(self, out: Path, codes: list[int], marks: dict[Path, int], first_dpn: dict[str, Any]):
         self.out, self.codes, self.marks_after_first = out, codes, marks
+        self.first_dpn = first_dpn  # the first invocation's dpn run (the second replaces it)
         self.results: dict[str, Any] = json.loads((out / "results.json").read_text())
 
 
@@ -53,8 +60,13 @@ def outcome(tmp_path_factory: pytest.TempPathFactory) -> Outcome:
     out = tmp_path_factory.mktemp("experiment") / "exp"
     first = main([*TINY, "--methods", "dpn", "--transport", "zenoh", "--out", str(out)])
     marks = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("done.json")}
-    second = main([*TINY, "--methods", "dpn,pixel", "--transport", "http", "--out", str(out)])
-    return Outcome(out, [first, second], marks)
+    dpn_run = out / "runs" / "dpn" / "task0" / "seed0"
+    first_dpn = {"done": json.loads((dpn_run / "done.json").read_text()), "returns": returns(dpn_run)}
+    second = main([
+        *TINY, "--methods", "dpn,pixel", "--transport", "http", "--reward-transform", "neg-distance",
+        "--out", str(out),
+    ])  # fmt: skip
+    return Outcome(out, [first, second], marks, first_dpn)
 
 
 def test_every_stage_wrote_its_outputs(outcome: Outcome) -> None:
@@ -70,6 +82,8 @@ def test_every_stage_wrote_its_outputs(outcome: Outcome) -> None:
     assert [row[0] for row in first_table(table)] == ["dpn", "pixel", "oracle"]
     assert set(outcome.results["methods"]) == {"dpn", "pixel", "oracle"}
     assert outcome.results["sac"]["train_freq"] == 1 and outcome.results["sac"]["gradient_steps"] == 1
+    assert outcome.results["reward_transform"] == outcome.results["sac"]["reward_transform"] == "neg-distance"
+    assert "(`--reward-transform neg-distance`)" in table
 
 
 def test_resume_reuses_data_and_models_and_skips_finished_runs(outcome: Outcome) -> None:
@@ -77,24 +91,34 @@ def test_resume_reuses_data_and_models_and_skips_finished_runs(outcome: Outcome)
     assert sorted(p.name for p in (out / "models" / "dpn").iterdir()) == ["1"]  # reused, not retrained
     assert len(outcome.marks_after_first) == 2  # dpn and oracle
     for marker, mtime in outcome.marks_after_first.items():
-        assert marker.stat().st_mtime_ns == mtime, f"{marker} was run again"
+        rerun = marker.stat().st_mtime_ns != mtime
+        # The new reward transform changes dpn's rewards (run again), not the oracle's (skipped).
+        assert rerun == (marker.parts[-4] == "dpn"), f"{marker}: run again {rerun}"
     second = json.loads((out / "timings.json").read_text())[-1]["stages"]
     assert second["collect"]["reused"] is True
     assert second["train"]["reused"] == ["dpn"] and second["train"]["trained"] == ["train pixel"]
-    assert second["sac"]["ran"] == 1
+    assert second["sac"]["ran"] == 2
 
 
-def test_rewards_came_over_each_transport(outcome: Outcome) -> None:
-    transports = {r["method"]: r["transport"] for r in outcome.results["runs"]}
-    assert transports == {"dpn": "zenoh", "pixel": "http", "oracle": "env"}
+def test_rewards_came_over_each_transport_with_each_transform(outcome: Outcome) -> None:
+    runs = {r["method"]: r for r in outcome.results["runs"]}
+    assert {m: r["transport"] for m, r in runs.items()} == {"dpn": "http", "pixel": "http", "oracle": "env"}
+    assert {m: r["reward_transform"] for m, r in runs.items()} == {
+        "dpn": "neg-distance", "pixel": "neg-distance", "oracle": None,
+    }  # fmt: skip
+    first = outcome.first_dpn
+    assert first["done"]["spec"]["transport"] == "zenoh"
+    assert first["done"]["spec"]["reward_transform"] == first["done"]["result"]["reward_transform"] == "paper"
+    # The paper's reward, -exp(distance), is at most -1 at every step.
+    assert len(first["returns"]) == 150 // EPISODE_STEPS
+    assert all(r <= -EPISODE_STEPS for r in first["returns"])
     for method in ("dpn", "pixel", "oracle"):
-        with open(outcome.out / "runs" / method / "task0" / "seed0" / "train.csv", newline="") as fh:
-            returns = [float(row["return"]) for row in csv.DictReader(fh)]
-        assert len(returns) == 150 // EPISODE_STEPS
-        if method == "oracle":  # the env's reward, -distance, is above -1 at every step
-            assert all(r > -EPISODE_STEPS for r in returns)
-        else:  # the service's reward, -exp(distance), is at most -1 at every step
-            assert all(r <= -EPISODE_STEPS for r in returns)
+        got = returns(outcome.out / "runs" / method / "task0" / "seed0")
+        assert len(got) == 150 // EPISODE_STEPS
+        assert all(r <= 0 for r in got)  # -distance: the env's (oracle) or the metric's
+    # Pixel distances are ~0.005: -distance sums to well above -1 per step, which -exp never is.
+    pixel = returns(outcome.out / "runs" / "pixel" / "task0" / "seed0")
+    assert all(r > -EPISODE_STEPS for r in pixel)
 
 
 def test_every_number_traces_to_a_run(outcome: Outcome) -> None:
@@ -141,8 +165,10 @@ def test_demo_is_a_small_cpu_experiment_of_dpn_against_pixel() -> None:
     from dpn.demo import DemoConfig, experiment_args
     from dpn.experiment_plan import ExperimentConfig, make_plan
 
+    assert ExperimentConfig().reward_transform == "paper"  # `dpn experiment`: the paper's reward
     cfg = tyro.cli(ExperimentConfig, args=experiment_args(DemoConfig()))
     plan = make_plan(cfg)
     assert cfg.preset == "cpu" and cfg.env == "reacher" and cfg.oracle
+    assert cfg.reward_transform == "neg-distance"  # the demo: -distance (DPN's scale; see dpn/demo.py)
     assert {"dpn", "pixel"} <= set(plan.methods) and plan.rows[-1] == "oracle"
     assert len(plan.tasks) * len(plan.seeds) * len(plan.rows) <= 6  # sized for 2 cores in < 20 min

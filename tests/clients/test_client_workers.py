@@ -16,7 +16,7 @@ from clients.envs import make_vec_env, register_goal
 from clients.http_client import RewardClient
 from clients.sim_worker import Config, SimWorker, serve_zenoh
 from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
-from clients.wrappers import ServiceRewardVecEnv
+from clients.wrappers import NegDistanceVecEnv, ServiceRewardVecEnv
 from metric.zenoh_config import zenoh_config
 
 SEED, STEPS, TASK = 7, 53, 3  # past the 50-step time limit: one autoreset per env
@@ -26,7 +26,7 @@ def rollout(venv: Any, steps: int = STEPS) -> dict[str, np.ndarray]:
     venv.seed(SEED)
     obs = [venv.reset()]
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, venv.num_envs, 2)).astype(np.float32)
-    rewards, dones, distances, versions, terminal = [], [], [], [], []
+    rewards, dones, distances, versions, terminal, latent = [], [], [], [], [], []
     for a in actions:
         o, r, d, infos = venv.step(a)
         obs.append(o)
@@ -34,6 +34,7 @@ def rollout(venv: Any, steps: int = STEPS) -> dict[str, np.ndarray]:
         dones.append(d)
         distances.append([i["goal_distance"] for i in infos])
         versions.append([i["model_version"] for i in infos])
+        latent.append([i["dpn_distance"] for i in infos])
         terminal += [i["terminal_observation"] for i in infos if "terminal_observation" in i]
     return {
         "obs": np.array(obs),
@@ -42,6 +43,7 @@ def rollout(venv: Any, steps: int = STEPS) -> dict[str, np.ndarray]:
         "distances": np.array(distances),
         "versions": np.array(versions),
         "terminal": np.array(terminal),
+        "dpn_distance": np.array(latent),
     }
 
 
@@ -134,6 +136,11 @@ def test_subprocess_workers_match_local_envs(service: Service, local: dict[str, 
     venv = WorkerVecEnv(local_workers(config, 1))
     try:
         assert_same(rollout(venv), local)
+        # `dpn rl --reward-transform neg-distance` with workers: the learner turns their replies' distances
+        # into rewards (the workers keep sending the paper's reward).
+        negated = rollout(NegDistanceVecEnv(venv))
+        np.testing.assert_allclose(negated["rewards"], -local["dpn_distance"], rtol=1e-6)
+        assert not np.allclose(negated["rewards"], local["rewards"], rtol=1e-3)
     finally:
         venv.close()
     assert all(not link.process.is_alive() for link in venv.links)  # type: ignore[attr-defined]
