@@ -93,7 +93,9 @@ def list_versions(repo: Path, name: str) -> list[int]:
     folder = Path(repo) / name
     if not folder.is_dir():
         return []
-    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and int(p.name) > 0)
+    return sorted(
+        int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and int(p.name) > 0
+    )
 
 
 def version_path(repo: Path, name: str, version: int) -> Path:

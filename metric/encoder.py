@@ -117,7 +117,9 @@ class ConvSoftArgmaxEncoder(nn.Module):
         layers: list[nn.Module] = []
         in_ch = 3
         for out_ch, stride in zip(config.channels, config.strides, strict=True):
-            layers.append(nn.Conv2d(in_ch, out_ch, config.kernel_size, stride, padding=config.kernel_size // 2))
+            layers.append(
+                nn.Conv2d(in_ch, out_ch, config.kernel_size, stride, padding=config.kernel_size // 2)
+            )
             if config.norm == "layer":
                 layers.append(nn.GroupNorm(1, out_ch))
             layers.append(nn.SiLU() if config.activation == "silu" else nn.ReLU())
@@ -158,4 +160,3 @@ def check_images(images: torch.Tensor, image_size: int) -> None:
     expected = (image_size, image_size, 3)
     if images.ndim != 4 or tuple(images.shape[1:]) != expected:
         raise ValueError(f"images must be [N, {image_size}, {image_size}, 3], got {list(images.shape)}")
-

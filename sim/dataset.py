@@ -104,7 +104,9 @@ class DatasetWriter:
         if not shards:
             raise DatasetError(f"{self.out}: no shards were written")
         with np.load(self.staging / shards[0].file) as first:
-            arrays = {k: {"dtype": str(first[k].dtype), "shape": list(first[k].shape[1:])} for k in first.files}
+            arrays = {
+                k: {"dtype": str(first[k].dtype), "shape": list(first[k].shape[1:])} for k in first.files
+            }
         manifest = {
             "format_version": FORMAT_VERSION,
             **dict(meta),

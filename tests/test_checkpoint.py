@@ -33,7 +33,9 @@ def repo(tmp_path: Path) -> Path:
 
 
 def frames(n: int = 5) -> torch.Tensor:
-    return torch.randint(0, 256, (n, 16, 16, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    return torch.randint(
+        0, 256, (n, 16, 16, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
 
 
 def test_versions_count_up_and_ignore_staging(repo: Path) -> None:

@@ -28,12 +28,16 @@ def test_reward_is_minus_exp_of_summed_huber() -> None:
 def test_reward_never_overflows() -> None:
     far = torch.full((1, 4000), 10.0)
     r = reward(far, torch.zeros(4000))
-    assert torch.isfinite(r).all() and r.item() == pytest.approx(-torch.exp(torch.tensor(MAX_EXPONENT)).item())
+    assert torch.isfinite(r).all() and r.item() == pytest.approx(
+        -torch.exp(torch.tensor(MAX_EXPONENT)).item()
+    )
 
 
 def test_mean_reduction_averages() -> None:
     obs = torch.tensor([[1.0, 0.0]])
-    assert distance(obs, torch.zeros(2), reduction="mean") == pytest.approx(huber(torch.tensor(1.0)).item() / 2)
+    assert distance(obs, torch.zeros(2), reduction="mean") == pytest.approx(
+        huber(torch.tensor(1.0)).item() / 2
+    )
 
 
 @pytest.mark.parametrize("norm", ["none", "layer"])
