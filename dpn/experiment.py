@@ -153,7 +153,8 @@ class Experiment:
     def _expected_training(self, method: str, data: Path, manifest: dict[str, Any]) -> dict[str, Any]:
         # The trainer's own parser and serialiser: what `dpn train` will record for these arguments,
         # with the fields it fills in from the dataset (image size; state size when it joins the state).
-        from trainer.train import config_dict, parse_config
+        from trainer.run_state import config_dict
+        from trainer.train import parse_config
 
         config = parse_config(self._train_args(method, data))
         encoder = dataclasses.replace(config.encoder, image_size=int(manifest["image_size"]))
@@ -165,7 +166,7 @@ class Experiment:
     def train(self, data: Path) -> dict[str, dict[str, Any]]:
         from metric.checkpoint import list_versions, read_manifest, version_path
         from sim.dataset import Dataset
-        from trainer.train import RESUME_FREE_FIELDS, STATE_JSON
+        from trainer.run_state import RESUME_FREE_FIELDS, STATE_JSON
 
         start = self.stage(2, f"train {', '.join(self.plan.methods)} ({self.cfg.preset} preset)")
         dataset = Dataset.open(data)

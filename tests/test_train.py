@@ -16,7 +16,8 @@ import sim.collect
 from dpn.cli import main as dpn_main
 from metric.checkpoint import list_versions, load_version, version_path
 from metric.encoder import build_encoder
-from trainer.train import STATE_JSON, STATE_TENSORS, main
+from trainer.run_state import STATE_JSON, STATE_TENSORS
+from trainer.train import main
 
 FAST = [
     "--preset",

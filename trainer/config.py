@@ -44,7 +44,9 @@ class TrainConfig:
     device: str = "auto"
     """auto (CUDA when available, else CPU), cpu or cuda."""
     threads: int = 0
-    """torch CPU threads (0: torch's default)."""
+    """torch CPU threads per process (0: torch's default; with several processes, the cores shared among them)."""
+    nproc: int = 1
+    """Local processes to train on with DistributedDataParallel (1: no DDP; under torchrun leave it at 1)."""
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     """Encoder architecture (image_size always follows the dataset)."""

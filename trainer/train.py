@@ -6,15 +6,14 @@ Writes, under the run folder (default runs/<name>): `train.csv` and `val.csv` (o
 validation step), TensorBoard scalars in `tb/`, and the training state `state.safetensors` +
 `state.json` that `--resume` continues from; then exports the encoder alone as the next version of
 `<repo>/<name>`. The method's model lives in its own module; this file only loops and logs.
+`--nproc K` (or `torchrun --nproc_per_node=K -m trainer.train ...`) trains data-parallel on K
+processes; trainer/distributed.py says how the work is shared.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
-import os
 import sys
 import time
 from collections import defaultdict
@@ -24,28 +23,27 @@ from typing import Any
 import numpy as np
 import torch
 import tyro
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from metric.checkpoint import Manifest, save_version, version_path
 from metric.reward import HUBER_DELTA
 from sim.dataset import Dataset, DatasetError, SegmentSampler
+from trainer import distributed
 from trainer.config import METHOD_NAMES, PRESETS, TrainConfig
+from trainer.distributed import SINGLE, Rank
 from trainer.methods import Method, MethodUnavailable, build_method, to_batch
+from trainer.run_state import (
+    RANKS_JSON,
+    STATE_JSON,
+    STATE_TENSORS,
+    CsvLog,
+    UsageError,
+    config_dict,
+    load_state,
+    save_state,
+)
 
-STATE_TENSORS = "state.safetensors"
-STATE_JSON = "state.json"
 FLOOR_RATIO_WARN = 0.9
-# Fields that may differ between a run and its --resume: they say how far and where, not what.
-RESUME_FREE_FIELDS = {
-    *("steps", "resume", "device", "threads", "repo", "name", "out"),
-    *("val_every", "log_every", "save_every", "floor_warn_fraction"),
-}
-
-
-class UsageError(Exception):
-    """Bad input to `dpn train`: printed as one line, exit code 2."""
 
 
 def parse_config(argv: list[str]) -> TrainConfig:
@@ -69,7 +67,16 @@ def check_config(config: TrainConfig) -> None:
         raise UsageError(
             f"--method: unknown method {config.method!r} (choose from {', '.join(METHOD_NAMES)})"
         )
-    for field in ("steps", "batch_size", "horizon", "val_every", "log_every", "save_every", "val_segments"):
+    for field in (
+        "steps",
+        "nproc",
+        "batch_size",
+        "horizon",
+        "val_every",
+        "log_every",
+        "save_every",
+        "val_segments",
+    ):
         if getattr(config, field) < 1:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
     if config.lr <= 0:
@@ -78,12 +85,11 @@ def check_config(config: TrainConfig) -> None:
         raise UsageError(f"--device: must be auto, cpu or cuda, got {config.device!r}")
     if config.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device: cuda requested but no CUDA device is available")
-
-
-def config_dict(config: TrainConfig) -> dict[str, Any]:
-    data = dataclasses.asdict(config)
-    data["encoder"] = config.encoder.to_dict()
-    return json.loads(json.dumps(data, default=str))
+    gpus = torch.cuda.device_count() if config.device != "cpu" and torch.cuda.is_available() else 0
+    if gpus and config.nproc > gpus:
+        raise UsageError(
+            f"--nproc: {config.nproc} processes need as many GPUs (nccl), found {gpus}; or --device cpu"
+        )
 
 
 def action_floors(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -92,94 +98,6 @@ def action_floors(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.nda
     windows = np.lib.stride_tricks.sliding_window_view(actions, horizon, axis=1).sum(axis=-1)
     summed = windows.reshape(-1, actions.shape[-1]).var(axis=0)
     return per_step.astype(np.float64), summed.astype(np.float64)
-
-
-class CsvLog:
-    """Append-only wide CSV whose columns are fixed by its first row (kept across --resume)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.columns: list[str] | None = None
-        if path.is_file():
-            with open(path, newline="") as fh:
-                self.columns = next(csv.reader(fh), None)
-
-    def write(self, row: dict[str, float]) -> None:
-        new = self.columns is None
-        if self.columns is None:
-            self.columns = list(row)
-        with open(self.path, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, self.columns, extrasaction="ignore", restval="")
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
-
-def save_state(
-    run_dir: Path,
-    method: Method,
-    optimizer: torch.optim.Optimizer,
-    step: int,
-    rng: np.random.Generator,
-    config: TrainConfig,
-) -> None:
-    """Weights, optimiser moments and RNGs as safetensors; everything else as JSON. Never a pickle."""
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in method.state_dict().items()}
-    opt = optimizer.state_dict()
-    scalars: dict[str, dict[str, Any]] = {}
-    for idx, entry in opt["state"].items():
-        for key, value in entry.items():
-            if torch.is_tensor(value):
-                tensors[f"optim.{idx}.{key}"] = value.detach().cpu().contiguous()
-            else:
-                scalars.setdefault(str(idx), {})[key] = value
-    tensors["rng.torch"] = torch.get_rng_state()
-    if torch.cuda.is_available():
-        tensors["rng.cuda"] = torch.cuda.get_rng_state()
-    meta = {
-        "step": step,
-        "config": config_dict(config),
-        "param_groups": opt["param_groups"],
-        "optim_scalars": scalars,
-        "numpy_rng": rng.bit_generator.state,
-    }
-    tmp = run_dir / f"{STATE_TENSORS}.tmp"
-    save_file(tensors, str(tmp), metadata={"step": str(step)})
-    (run_dir / f"{STATE_JSON}.tmp").write_text(json.dumps(meta, indent=1))
-    os.replace(tmp, run_dir / STATE_TENSORS)
-    os.replace(run_dir / f"{STATE_JSON}.tmp", run_dir / STATE_JSON)
-
-
-def load_state(
-    run_dir: Path,
-    method: Method,
-    optimizer: torch.optim.Optimizer,
-    rng: np.random.Generator,
-    config: TrainConfig,
-) -> int:
-    try:
-        meta = json.loads((run_dir / STATE_JSON).read_text())
-        tensors = load_file(str(run_dir / STATE_TENSORS))
-    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
-        raise UsageError(f"--resume: no readable training state in {run_dir} ({exc})") from exc
-    saved, current = meta["config"], config_dict(config)
-    differs = sorted(k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k) != current[k])
-    if differs:
-        raise UsageError(f"--resume: options differ from the saved run in {differs}; pass the same ones")
-    method.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    state: dict[int, dict[str, Any]] = defaultdict(dict)
-    for key, value in tensors.items():
-        if key.startswith("optim."):
-            _, idx, name = key.split(".", 2)
-            state[int(idx)][name] = value
-    for idx, entry in meta["optim_scalars"].items():
-        state[int(idx)].update(entry)
-    optimizer.load_state_dict({"state": dict(state), "param_groups": meta["param_groups"]})
-    torch.set_rng_state(tensors["rng.torch"])
-    if "rng.cuda" in tensors and torch.cuda.is_available():
-        torch.cuda.set_rng_state(tensors["rng.cuda"])
-    rng.bit_generator.state = meta["numpy_rng"]
-    return int(meta["step"])
 
 
 def validate(
@@ -217,22 +135,35 @@ def floor_dims(metrics: dict[str, float]) -> list[int]:
 
 
 def export(
-    method: Method, config: TrainConfig, name: str, dataset: Dataset, step: int, val: dict[str, float]
+    method: Method,
+    config: TrainConfig,
+    name: str,
+    dataset: Dataset,
+    step: int,
+    val: dict[str, float],
+    world_size: int = 1,
 ) -> Manifest:
     finite = {k: float(v) for k, v in val.items() if math.isfinite(v)}
     return save_version(
         config.repo, name, method.encoder, method.encoder_config, config.method,
         dataset_fingerprint=dataset.fingerprint, steps_trained=step, validation_metrics=finite,
-        training_config=config_dict(config), huber_delta=config.huber_delta or HUBER_DELTA,
+        training_config={**config_dict(config), "world_size": world_size}, huber_delta=config.huber_delta or HUBER_DELTA,
         reward_reduction=method.reward_reduction,
     )  # fmt: skip
 
 
 def train(config: TrainConfig, log: Any = print) -> Manifest:
-    """Run one training job from a checked config; returns the exported version's manifest."""
-    if config.threads > 0:
-        torch.set_num_threads(config.threads)
-    device = torch.device("cuda" if config.device != "cpu" and torch.cuda.is_available() else "cpu")
+    """Run one single-process training job from a checked config; returns the exported version's manifest."""
+    manifest = train_rank(config, log, SINGLE)
+    assert manifest is not None  # rank 0 always exports
+    return manifest
+
+
+def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Manifest | None:
+    """This rank's part of a training job; rank 0 returns the exported manifest, the others None."""
+    distributed.set_threads(config.threads, rank)
+    log = log if rank.is_main else distributed.silent
+    device = distributed.device_for(config.device, rank)
     try:
         dataset = Dataset.open(config.data or "")
         episodes = dataset.load()
@@ -247,21 +178,30 @@ def train(config: TrainConfig, log: Any = print) -> Manifest:
     if config.horizon > length:
         raise UsageError(f"--horizon: must be <= the episode length {length}, got {config.horizon}")
     name = config.name or config.method
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
+    shard = distributed.share(train_idx, rank)
+    if len(shard) == 0:
+        raise UsageError(
+            f"--nproc: {len(train_idx)} training episodes cannot be shared among {rank.world_size} processes"
+        )
+    torch.manual_seed(config.seed)  # the same seed on every rank: identical initial weights
     try:
         method = build_method(config.method, config, int(action_dim), config.horizon).to(device)
     except MethodUnavailable as exc:
         raise UsageError(f"--method: {exc}") from exc
+    rng = np.random.default_rng(distributed.sampling_seed(config.seed, rank))
+    if not rank.is_main:
+        torch.manual_seed(distributed.sampling_seed(config.seed, rank))
     if not method.trainable:
-        manifest = export(method, config, name, dataset, 0, {})
+        if not rank.is_main:
+            return None
+        manifest = export(method, config, name, dataset, 0, {}, rank.world_size)
         log(f"exported {config.method} (no training): {version_path(config.repo, name, manifest.version)}")
         return manifest
 
     run_dir = Path(config.out or Path("runs") / name)
     run_dir.mkdir(parents=True, exist_ok=True)
     floors = action_floors(episodes["actions"][train_idx], config.horizon)
-    sampler = SegmentSampler(episodes, train_idx, config.horizon)
+    sampler = SegmentSampler(episodes, shard, config.horizon)
     val_sampler = SegmentSampler(episodes, val_idx, config.horizon)
     val_rng = np.random.default_rng(config.seed + 1)
     chunk = 4 * config.batch_size
@@ -270,24 +210,36 @@ def train(config: TrainConfig, log: Any = print) -> Manifest:
         for i in range(0, config.val_segments, chunk)
     ]
     optimizer = torch.optim.Adam(method.parameters(), lr=config.lr)
-    step = load_state(run_dir, method, optimizer, rng, config) if config.resume else 0
-    if not config.resume:
+    step = load_state(run_dir, method, optimizer, rng, config, rank.world_size) if config.resume else 0
+    if step and not rank.is_main:
+        # Only rank 0's RNGs are in the state; the others start fresh streams from the step reached.
+        rng = np.random.default_rng(distributed.sampling_seed(config.seed, rank, step))
+        torch.manual_seed(distributed.sampling_seed(config.seed, rank, step))
+    if not config.resume and rank.is_main:
         for stale in ("train.csv", "val.csv"):
             (run_dir / stale).unlink(missing_ok=True)
     from torch.utils.tensorboard import SummaryWriter  # slow import: only once training really starts
 
-    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if config.resume else None)
-    train_csv, val_csv = CsvLog(run_dir / "train.csv"), CsvLog(run_dir / "val.csv")
+    distributed.init(rank, device)
+    loss_fn = distributed.wrap(method, device, rank)
+    if rank.is_main:
+        writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if config.resume else None)
+        train_csv, val_csv = CsvLog(run_dir / "train.csv"), CsvLog(run_dir / "val.csv")
     log(f"{config.method} on {config.data} ({len(train_idx)} train / {len(val_idx)} val episodes, {size}px), "
         f"device {device}, floor Var(a) per dim {np.round(floors[0], 4).tolist()}")  # fmt: skip
+    if rank.distributed:
+        log(f"data-parallel on {rank.world_size} processes, {len(shard)} training episodes each (rank 0)")
     val: dict[str, float] = {}
     sums: dict[str, float] = defaultdict(float)
     started, n_logged = time.monotonic(), 0
     warned = False
-    bar = tqdm(total=config.steps, initial=step, desc=f"train {name}", dynamic_ncols=True, leave=True)
+    bar = tqdm(
+        total=config.steps, initial=step, desc=f"train {name}", dynamic_ncols=True, leave=True,
+        disable=not rank.is_main,
+    )  # fmt: skip
     while step < config.steps:
         batch = to_batch(sampler.sample(config.batch_size, rng), device)
-        loss, terms = method.loss(batch)
+        loss, terms = loss_fn(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if config.grad_clip > 0:
@@ -298,6 +250,8 @@ def train(config: TrainConfig, log: Any = print) -> Manifest:
         for key, value in terms.items():
             sums[key] += value
         n_logged += 1
+        if not rank.is_main:  # validation, logs and the training state are rank 0's alone
+            continue
         if step % config.log_every == 0 or step == config.steps:
             row = {k: v / n_logged for k, v in sums.items()}
             for i, alpha in enumerate(getattr(method, "alpha_values", list)()):
@@ -334,10 +288,13 @@ def train(config: TrainConfig, log: Any = print) -> Manifest:
                     f"floor in dims {stuck}: the planner is not carrying the goal image to those actions"
                 )
         if step % config.save_every == 0 or step == config.steps:
-            save_state(run_dir, method, optimizer, step, rng, config)
+            save_state(run_dir, method, optimizer, step, rng, config, rank.world_size)
     bar.close()
+    distributed.check_ranks_agree(method, rank, run_dir / RANKS_JSON)  # collective: every rank calls it
+    if not rank.is_main:
+        return None
     writer.close()
-    manifest = export(method, config, name, dataset, step, val)
+    manifest = export(method, config, name, dataset, step, val, rank.world_size)
     wall = time.monotonic() - started
     log(f"trained {step} steps in {wall:.0f} s this session")
     if floor_dims(val):
@@ -348,12 +305,35 @@ def train(config: TrainConfig, log: Any = print) -> Manifest:
     return manifest
 
 
-def main(argv: list[str]) -> int:
+def run_rank(argv: list[str], spawned: bool = False) -> int:
+    """Parse, check and train as the rank the environment names (SINGLE outside torchrun)."""
+    rank = SINGLE
     try:
+        try:
+            rank = distributed.from_env()
+        except ValueError as exc:
+            raise UsageError(f"torchrun environment: {exc}") from exc
         config = parse_config(argv)
         check_config(config)
-        train(config)
+        if config.nproc > 1 and not spawned:
+            if rank.distributed:
+                raise UsageError(
+                    f"--nproc: already one of {rank.world_size} torchrun processes; leave it at 1"
+                )
+            return distributed.spawn(argv, config.nproc)
+        train_rank(config, rank=rank)
     except UsageError as exc:
-        print(f"dpn train: error: {exc}", file=sys.stderr)
+        if rank.is_main:  # every rank fails alike: one line, not K
+            print(f"dpn train: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        distributed.shutdown()
     return 0
+
+
+def main(argv: list[str]) -> int:
+    return run_rank(argv)
+
+
+if __name__ == "__main__":  # torchrun --nproc_per_node=K -m trainer.train ...
+    sys.exit(main(sys.argv[1:]))

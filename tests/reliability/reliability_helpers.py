@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -85,5 +86,14 @@ def raw_request(
         if not chunk:
             break
         reply += chunk
+    # The head and the body may arrive in separate segments: read the body to its stated length.
+    head_end = reply.find(b"\r\n\r\n")
+    match = re.search(rb"(?im)^content-length:\s*(\d+)", reply[:head_end]) if head_end >= 0 else None
+    if match:
+        while len(reply) - (head_end + 4) < int(match.group(1)):
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            reply += chunk
     status = int(reply.split(b" ", 2)[1]) if reply else 0
     return status, reply, sock

@@ -1,0 +1,137 @@
+"""A run folder's files: the CSV logs and the training state that `--resume` continues from.
+
+The state is weights, optimiser moments and RNG states as safetensors, and everything else as JSON:
+never a pickle, so a run folder is as safe to open as a model version.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from trainer.config import TrainConfig
+from trainer.methods import Method
+
+STATE_TENSORS = "state.safetensors"
+STATE_JSON = "state.json"
+RANKS_JSON = "ranks.json"  # every rank's final weight checksums (rank 0 writes it)
+# Fields that may differ between a run and its --resume: they say how far and where, not what.
+RESUME_FREE_FIELDS = {
+    *("steps", "resume", "device", "threads", "nproc", "repo", "name", "out"),
+    *("val_every", "log_every", "save_every", "floor_warn_fraction"),
+}
+
+
+class UsageError(Exception):
+    """Bad input to `dpn train`: printed as one line, exit code 2."""
+
+
+def config_dict(config: TrainConfig) -> dict[str, Any]:
+    data = dataclasses.asdict(config)
+    data["encoder"] = config.encoder.to_dict()
+    return json.loads(json.dumps(data, default=str))
+
+
+class CsvLog:
+    """Append-only wide CSV whose columns are fixed by its first row (kept across --resume)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.columns: list[str] | None = None
+        if path.is_file():
+            with open(path, newline="") as fh:
+                self.columns = next(csv.reader(fh), None)
+
+    def write(self, row: dict[str, float]) -> None:
+        new = self.columns is None
+        if self.columns is None:
+            self.columns = list(row)
+        with open(self.path, "a", newline="") as fh:
+            writer = csv.DictWriter(fh, self.columns, extrasaction="ignore", restval="")
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+
+def save_state(
+    run_dir: Path,
+    method: Method,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    rng: np.random.Generator,
+    config: TrainConfig,
+    world_size: int = 1,
+) -> None:
+    """Weights, optimiser moments and RNGs as safetensors; everything else as JSON. Never a pickle."""
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in method.state_dict().items()}
+    opt = optimizer.state_dict()
+    scalars: dict[str, dict[str, Any]] = {}
+    for idx, entry in opt["state"].items():
+        for key, value in entry.items():
+            if torch.is_tensor(value):
+                tensors[f"optim.{idx}.{key}"] = value.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(idx), {})[key] = value
+    tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available():
+        tensors["rng.cuda"] = torch.cuda.get_rng_state()
+    meta = {
+        "step": step,
+        "world_size": world_size,
+        "config": config_dict(config),
+        "param_groups": opt["param_groups"],
+        "optim_scalars": scalars,
+        "numpy_rng": rng.bit_generator.state,
+    }
+    tmp = run_dir / f"{STATE_TENSORS}.tmp"
+    save_file(tensors, str(tmp), metadata={"step": str(step)})
+    (run_dir / f"{STATE_JSON}.tmp").write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, run_dir / STATE_TENSORS)
+    os.replace(run_dir / f"{STATE_JSON}.tmp", run_dir / STATE_JSON)
+
+
+def load_state(
+    run_dir: Path,
+    method: Method,
+    optimizer: torch.optim.Optimizer,
+    rng: np.random.Generator,
+    config: TrainConfig,
+    world_size: int = 1,
+) -> int:
+    try:
+        meta = json.loads((run_dir / STATE_JSON).read_text())
+        tensors = load_file(str(run_dir / STATE_TENSORS))
+    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
+        raise UsageError(f"--resume: no readable training state in {run_dir} ({exc})") from exc
+    saved, current = meta["config"], config_dict(config)
+    differs = sorted(k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k) != current[k])
+    if differs:
+        raise UsageError(f"--resume: options differ from the saved run in {differs}; pass the same ones")
+    if int(meta.get("world_size", 1)) != world_size:
+        raise UsageError(
+            f"--nproc: the saved run trained on {meta.get('world_size', 1)} processes, this one has {world_size}"
+        )
+    method.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict[str, Any]] = defaultdict(dict)
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            _, idx, name = key.split(".", 2)
+            state[int(idx)][name] = value
+    for idx, entry in meta["optim_scalars"].items():
+        state[int(idx)].update(entry)
+    optimizer.load_state_dict({"state": dict(state), "param_groups": meta["param_groups"]})
+    torch.set_rng_state(tensors["rng.torch"])
+    if "rng.cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["rng.cuda"])
+    rng.bit_generator.state = meta["numpy_rng"]
+    return int(meta["step"])
