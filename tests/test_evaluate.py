@@ -15,11 +15,11 @@ from metric.reward import distance
 from sim import collect
 from sim.dataset import Dataset
 from trainer import eval_plots
-from trainer.evaluate import (
+from trainer.evaluate import main
+from trainer.metric_scores import (
     EvalFrames,
     MetricModel,
     eval_frames,
-    main,
     metric_distance_fn,
     sample_pair_sets,
     spearman_scores,

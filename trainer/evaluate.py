@@ -11,6 +11,7 @@ distance (Euclidean between the dataset's `true_pos` points, averaged over point
 
 and plots the normalised distance to the goal along trajectories that approach it
 (see `trainer.eval_plots`). Writes metric_table.md, metrics.json and metric_along_trajectory.png.
+The scoring itself lives in `trainer.metric_scores`; this file loads models and data and reports.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import json
 import math
 import sys
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
@@ -28,8 +29,6 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 import tyro
-from scipy.stats import spearmanr
-from torch import nn
 
 from metric.checkpoint import (
     MANIFEST,
@@ -40,13 +39,17 @@ from metric.checkpoint import (
     load_version,
     version_path,
 )
-from metric.encoder import EncoderConfig, build_encoder, check_images
-from metric.reward import HUBER_DELTA, Reduction, distance
+from metric.encoder import check_images
 from sim.dataset import Dataset, DatasetError
 from trainer import eval_plots
-
-DistanceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""Distances between frames given by two equal-length arrays of frame indices."""
+from trainer.metric_scores import (
+    EvalError,
+    MetricModel,
+    control_model,
+    embed,
+    spearman,
+    spearman_table,
+)
 
 
 @dataclass(frozen=True)
@@ -81,155 +84,6 @@ class EvalConfig:
     """Frames per encoder forward pass."""
     device: str = "cpu"
     """Torch device for the encoders."""
-
-
-class EvalError(Exception):
-    """Bad input to eval-metric; the message names the argument or file."""
-
-
-class MetricModel(NamedTuple):
-    """An encoder and how its reward reduces latent differences: all a distance needs."""
-
-    encoder: nn.Module
-    huber_delta: float = HUBER_DELTA
-    reward_reduction: Reduction = "sum"
-
-    @classmethod
-    def from_loaded(cls, loaded: LoadedModel) -> MetricModel:
-        m = loaded.manifest
-        return cls(loaded.encoder, m.huber_delta, m.reward_reduction)
-
-
-class EvalFrames(NamedTuple):
-    """All frames of the held-out episodes, flattened episode-major: frame i = (episode[i], step[i])."""
-
-    images: np.ndarray  # uint8 [N,S,S,3]
-    true_pos: np.ndarray  # float32 [N,K,2]
-    episode: np.ndarray  # int [N], dataset episode index
-    step: np.ndarray  # int [N]
-    frames_per_episode: int
-
-
-class PairSets(NamedTuple):
-    """Frame indices every metric is scored on, drawn once so that all rows see the same pairs."""
-
-    pairs: tuple[np.ndarray, np.ndarray]
-    goals: np.ndarray  # [G]
-    local: tuple[np.ndarray, np.ndarray]
-
-
-def eval_frames(episodes: Mapping[str, np.ndarray], indices: np.ndarray) -> EvalFrames:
-    images = episodes["images"][indices]
-    e, t1 = images.shape[:2]
-    return EvalFrames(
-        images=images.reshape(e * t1, *images.shape[2:]),
-        true_pos=episodes["true_pos"][indices].reshape(e * t1, *episodes["true_pos"].shape[2:]),
-        episode=np.repeat(np.asarray(indices), t1),
-        step=np.tile(np.arange(t1), e),
-        frames_per_episode=t1,
-    )
-
-
-def sample_pair_sets(frames: EvalFrames, n_pairs: int, n_goals: int, rng: np.random.Generator) -> PairSets:
-    n, t1 = len(frames.images), frames.frames_per_episode
-    if n < 2 or t1 < 2:
-        raise EvalError(f"held-out set too small: {n} frames, {t1} per episode")
-    # One stream per set: asking for more goals leaves the pairs as they were.
-    pair_rng, goal_rng, local_rng = rng.spawn(3)
-    a = pair_rng.integers(n, size=n_pairs)
-    b = (a + pair_rng.integers(1, n, size=n_pairs)) % n  # never a frame with itself
-    goals = goal_rng.choice(n, size=min(n_goals, n), replace=False)
-    gap = local_rng.integers(1, min(3, t1 - 1) + 1, size=n_pairs)
-    episode = local_rng.integers(n // t1, size=n_pairs)
-    start = local_rng.integers(0, t1 - gap)
-    first = episode * t1 + start
-    return PairSets((a, b), goals, (first, first + gap))
-
-
-def true_distance(pos_a: np.ndarray, pos_b: np.ndarray) -> np.ndarray:
-    """Euclidean distance between corresponding true points [..., K, 2], averaged over the K points."""
-    return np.linalg.norm(pos_a - pos_b, axis=-1).mean(axis=-1)
-
-
-def true_distance_fn(frames: EvalFrames) -> DistanceFn:
-    return lambda a, b: true_distance(frames.true_pos[a], frames.true_pos[b])
-
-
-@torch.no_grad()
-def embed(encoder: nn.Module, images: np.ndarray, batch_size: int = 256, device: str = "cpu") -> torch.Tensor:
-    """Embeddings [N, D] on the CPU of uint8 frames [N, S, S, 3], in batches."""
-    encoder.eval().to(device)
-    out = [
-        encoder(torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).to(device)).float().cpu()
-        for i in range(0, len(images), batch_size)
-    ]
-    return torch.cat(out)
-
-
-def metric_distance_fn(
-    model: MetricModel, images: np.ndarray, batch_size: int = 256, device: str = "cpu"
-) -> DistanceFn:
-    emb = embed(model.encoder, images, batch_size, device)
-
-    def dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        ia, ib = torch.from_numpy(np.asarray(a)), torch.from_numpy(np.asarray(b))
-        return distance(emb[ia], emb[ib], model.huber_delta, model.reward_reduction).numpy()
-
-    return dist
-
-
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman's rho; NaN when either side is constant (a collapsed metric ranks nothing)."""
-    if np.ptp(x) == 0 or np.ptp(y) == 0:
-        return math.nan
-    return float(spearmanr(x, y).statistic)
-
-
-def spearman_scores(metric: DistanceFn, truth: DistanceFn, n_frames: int, sets: PairSets) -> dict[str, float]:
-    """The three Spearman columns (and the spread over goals) of one metric."""
-    per_goal = []
-    everyone = np.arange(n_frames)
-    for g in sets.goals:
-        others = everyone[everyone != g]
-        goal = np.full_like(others, g)
-        per_goal.append(spearman(metric(others, goal), truth(others, goal)))
-    return {
-        "pairs": spearman(metric(*sets.pairs), truth(*sets.pairs)),
-        "goals": float(np.mean(per_goal)),
-        "goals_std": float(np.std(per_goal)),
-        "local": spearman(metric(*sets.local), truth(*sets.local)),
-    }
-
-
-def spearman_table(
-    models: Mapping[str, MetricModel],
-    episodes: Mapping[str, np.ndarray],
-    indices: np.ndarray,
-    n_pairs: int = 2000,
-    n_goals: int = 5,
-    seed: int = 0,
-    batch_size: int = 256,
-    device: str = "cpu",
-) -> dict[str, dict[str, float]]:
-    """Spearman scores of every model on the frames of episodes `indices`, all on the same pairs."""
-    frames = eval_frames(episodes, indices)
-    sets = sample_pair_sets(frames, n_pairs, n_goals, np.random.default_rng(seed))
-    truth = true_distance_fn(frames)
-    return {
-        label: spearman_scores(
-            metric_distance_fn(m, frames.images, batch_size, device), truth, len(frames.images), sets
-        )
-        for label, m in models.items()
-    }
-
-
-def control_model(config: EncoderConfig, seed: int, huber_delta: float = HUBER_DELTA) -> MetricModel:
-    """An untrained encoder of `config`'s architecture with seeded random weights."""
-    generator_state = torch.random.get_rng_state()
-    torch.manual_seed(seed)
-    encoder = build_encoder(config).eval()
-    torch.random.set_rng_state(generator_state)
-    return MetricModel(encoder, huber_delta, "sum")
 
 
 class ModelRef(NamedTuple):
