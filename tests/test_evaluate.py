@@ -15,7 +15,7 @@ from metric.reward import distance
 from sim import collect
 from sim.dataset import Dataset
 from trainer import eval_plots
-from trainer.evaluate import main
+from trainer.evaluate import main, select_true_pos
 from trainer.metric_scores import (
     EvalFrames,
     MetricModel,
@@ -164,6 +164,11 @@ def test_cli_writes_table_json_and_plot(
         (["--names", "small"], "takes 16px frames"),
         (["--names", "conv", "--pairs", "0"], "--pairs must be >= 1"),
         (["--names", "conv", "--val-fraction", "1.5"], "--val-fraction"),
+        (
+            ["--names", "conv", "--true-pos", "elbow"],
+            "--true-pos: ['elbow'] not in this dataset's true points",
+        ),
+        (["--names", "conv", "--true-pos", "fingertip,fingertip"], "repeats a point"),
     ],
 )
 def test_bad_input_exits_2_naming_the_problem(
@@ -191,3 +196,16 @@ def test_missing_repo_data_and_corrupt_version_exit_2(
     assert main(["--repo", str(broken), "--names", "conv", "--data", str(data)]) == 2
     err = capsys.readouterr().err
     assert "conv/1 cannot be loaded" in err and "sha256" in err
+
+
+def test_true_pos_keeps_only_the_named_points() -> None:
+    """On a two-object scene the true distance can follow one object only (pusher: the target)."""
+    rng = np.random.default_rng(0)
+    episodes = {"true_pos": rng.normal(size=(3, 4, 2, 2)), "images": np.zeros((3, 4, 1, 1, 3), np.uint8)}
+    manifest = {"true_pos_names": ["target", "distractor"]}
+    picked, names = select_true_pos(episodes, manifest, "distractor")
+    assert names == ["distractor"] and picked["true_pos"].shape == (3, 4, 1, 2)
+    np.testing.assert_array_equal(picked["true_pos"][:, :, 0], episodes["true_pos"][:, :, 1])
+    everything, all_names = select_true_pos(episodes, manifest, "")
+    assert all_names == ["target", "distractor"] and everything["true_pos"] is not episodes["true_pos"]
+    np.testing.assert_array_equal(everything["true_pos"], episodes["true_pos"])

@@ -84,6 +84,9 @@ class EvalConfig:
     """Frames per encoder forward pass."""
     device: str = "cpu"
     """Torch device for the encoders."""
+    true_pos: str = ""
+    """Comma-separated true points the true distance averages over (the dataset's `true_pos_names`, e.g.
+    `target` on pusher; default: all of them)."""
 
 
 class ModelRef(NamedTuple):
@@ -154,6 +157,23 @@ def _split(dataset: Dataset, cfg: EvalConfig, models: Sequence[LoadedModel]) -> 
     return val, fraction, split_seed
 
 
+def select_true_pos(
+    episodes: dict[str, np.ndarray], manifest: dict[str, Any], names: str
+) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The episodes with `true_pos` cut to the named points (`--true-pos`), and the names kept."""
+    available = list(
+        manifest.get("true_pos_names") or [f"point{i}" for i in range(episodes["true_pos"].shape[2])]
+    )
+    wanted = [n.strip() for n in names.split(",") if n.strip()] or available
+    unknown = [n for n in wanted if n not in available]
+    if unknown:
+        raise EvalError(f"--true-pos: {unknown} not in this dataset's true points {available}")
+    if len(set(wanted)) != len(wanted):
+        raise EvalError(f"--true-pos: {names!r} repeats a point")
+    keep = [available.index(n) for n in wanted]
+    return {**episodes, "true_pos": episodes["true_pos"][:, :, keep]}, wanted
+
+
 def _row(label: str, method: str, model: str, latent_dim: int, steps: int) -> dict[str, Any]:
     return {
         "label": label,
@@ -179,6 +199,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     except DatasetError as exc:
         raise EvalError(f"--data: {exc}") from exc
     size = int(dataset.manifest["image_size"])
+    episodes, true_names = select_true_pos(episodes, dataset.manifest, cfg.true_pos)
     for m in models:
         try:
             check_images(torch.from_numpy(episodes["images"][0, :1]), m.manifest.input.image_size)
@@ -234,7 +255,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     header = (
         f"Held-out: {len(val)} episodes ({len(val) * episodes['images'].shape[1]} frames) of {cfg.data} "
         f"(split val_fraction={fraction}, seed={split_seed}); {cfg.pairs} random and {cfg.pairs} local pairs, "
-        f"{cfg.goals} goals; eval seed {cfg.seed}."
+        f"{cfg.goals} goals; eval seed {cfg.seed}; true distance: {', '.join(true_names)}."
     )
     (cfg.out / "metric_table.md").write_text(header + "\n\n" + table + "\n")
     plot_path = cfg.out / "metric_along_trajectory.png"
@@ -246,6 +267,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     report = {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "dataset": {"path": str(cfg.data), "fingerprint": dataset.fingerprint, "image_size": size},
+        "true_pos": true_names,
         "split": {"val_fraction": fraction, "seed": split_seed, "episodes": [int(i) for i in val]},
         "rows": rows,
         "by_method": eval_plots.method_summary(rows),

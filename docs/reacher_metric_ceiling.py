@@ -1,0 +1,88 @@
+"""What Spearman score can a metric of the arm's pose reach on the reacher? (docs/method.md, issue 4)
+
+Scores distances computed from the ground-truth joint angles, not from images, with the same
+held-out split, pairs and goals as `dpn eval-metric` (trainer.metric_scores), against the same true
+distance (fingertip to fingertip):
+
+    .venv/bin/python docs/reacher_metric_ceiling.py --data data/reacher48 --goals 20
+
+A learned encoder's feature points sit on parts of the arm; these rows say what a perfect encoder of
+each kind would score, so a learned row is read against them rather than against 1.0.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+import numpy as np
+
+from sim.dataset import Dataset
+from sim.reacher import FOREARM, UPPER_ARM
+from trainer.metric_scores import eval_frames, sample_pair_sets, spearman_scores, true_distance_fn
+
+
+def wrapped(delta: np.ndarray) -> np.ndarray:
+    """Joint-angle differences folded into [-pi, pi]: the hinges are unlimited."""
+    return (delta + np.pi) % (2 * np.pi) - np.pi
+
+
+def arm_points(q: np.ndarray, per_link: int) -> np.ndarray:
+    """[N, 2 * per_link, 2] points spread evenly along the upper arm and the forearm."""
+    elbow = UPPER_ARM * np.stack([np.cos(q[:, 0]), np.sin(q[:, 0])], axis=-1)
+    tip = elbow + FOREARM * np.stack([np.cos(q[:, 0] + q[:, 1]), np.sin(q[:, 0] + q[:, 1])], axis=-1)
+    s = np.linspace(1 / per_link, 1, per_link)[None, :, None]
+    return np.concatenate([elbow[:, None] * s, elbow[:, None] + (tip - elbow)[:, None] * s], axis=1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="data/reacher48")
+    parser.add_argument("--val-fraction", type=float, default=0.1)
+    parser.add_argument("--split-seed", type=int, default=0)
+    parser.add_argument("--pairs", type=int, default=2000)
+    parser.add_argument("--goals", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    dataset = Dataset.open(args.data)
+    episodes = dataset.load()
+    _, val = dataset.split(args.val_fraction, args.split_seed)
+    frames = eval_frames(episodes, val)
+    q = episodes["states"][val][..., :2].reshape(-1, 2).astype(np.float64)
+    sets = sample_pair_sets(frames, args.pairs, args.goals, np.random.default_rng(args.seed))
+    truth = true_distance_fn(frames)
+    points = arm_points(q, per_link=8)
+    elbow, tip = points[:, 7], points[:, 15]
+
+    def rows() -> dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
+        def joints(order: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+            return lambda a, b: np.linalg.norm(wrapped(q[a] - q[b]), ord=order, axis=-1)
+
+        def pts(p: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+            return lambda a, b: np.linalg.norm(p[a] - p[b], axis=-1).sum(axis=-1)
+
+        return {
+            "joint angles, L2 (wrapped)": joints(2),
+            "joint angles, L-inf (wrapped): steps to reach at full speed": joints(np.inf),
+            "elbow position only": lambda a, b: np.linalg.norm(elbow[a] - elbow[b], axis=-1),
+            "elbow + fingertip positions (equal weight)": pts(np.stack([elbow, tip], axis=1)),
+            "16 points spread evenly along the arm": pts(points),
+            "elbow + 2 x fingertip": pts(np.stack([elbow, tip, tip], axis=1)),
+            "fingertip position (the true distance itself)": lambda a, b: np.linalg.norm(
+                tip[a] - tip[b], axis=-1
+            ),
+        }
+
+    print(
+        f"held-out: {len(val)} episodes of {args.data} (split {args.val_fraction}, seed {args.split_seed})\n"
+    )
+    print("| distance from the true state | pairs | goals (± over goals) | local |")
+    print("|---|---:|---:|---:|")
+    for name, fn in rows().items():
+        s = spearman_scores(fn, truth, len(frames.images), sets)
+        print(f"| {name} | {s['pairs']:.3f} | {s['goals']:.3f} ± {s['goals_std']:.3f} | {s['local']:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
