@@ -1,6 +1,6 @@
 """Serving benchmark: one encoder, from the in-process forward pass (the ceiling) to every wire path.
 
-    .venv/bin/python bench/serve.py [--seconds 2] [--threads 1] [--out bench/results/serve.json]
+    .venv/bin/python bench/serve.py [--seconds 2] [--repeats 3] [--no-inline] [--out bench/results/serve.json]
 
 Rows, all with the same encoder version (the `cpu` preset architecture, random init) and the same
 torch thread count, in one process tree (this process is the client; servers are subprocesses):
@@ -10,6 +10,10 @@ torch thread count, in one process tree (this process is the client; servers are
 - per precision (fp32, bf16 autocast) and batch size (1, 8, 64): images/s, p50 and p99 latency,
   and the ratio of throughput to the ceiling's at the same batch size and precision;
 - batching: 16 concurrent single-image clients with dynamic batching on (max_batch 64) and off (1).
+The machine is shared, so its load drifts: every server row is measured --repeats times, each time
+right after the ceiling at the same batch and precision, and reports the median of those repeats
+(its ratio: the median of the repeats' ratios). The batching rows alternate "off" and "on" servers
+that run side by side. The load average is printed at the start and at the end.
 HTTP rows use a minimal asyncio HTTP/1.1 keep-alive client so that the client's own cost stays small.
 Prints tables and writes JSON (rows + machine) to --out.
 """
@@ -25,8 +29,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +46,7 @@ from serve_load import (  # a sibling module: bench/ is on sys.path when run as 
     free_port,
     http_calls,
     measure,
+    median_row,
     summarize,
     zenoh_embed,
 )
@@ -64,7 +69,11 @@ class Config:
     precisions: tuple[str, ...] = ("fp32", "bf16")
     """Forward precisions to run every row in."""
     seconds: float = 2.0
-    """Measuring time per row (after warm-up)."""
+    """Measuring time per repeat of a row (after warm-up)."""
+    repeats: int = 3
+    """Repeats of every row (each right after its own ceiling); the median is reported."""
+    inline: bool = True
+    """Let the server's Zenoh workers run idle-batcher passes themselves (`--no-inline`: the old path)."""
     threads: int = 1
     """torch intra-op threads, the same for the ceiling and every server."""
     clients: int = 16
@@ -122,6 +131,7 @@ def dpn_serve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterat
         "--bf16-tolerance", "1",  # a random-init encoder's flat maps exceed the default (docs/benchmarks.md)
         "--max-batch", str(max_batch), "--max-delay-ms", str(cfg.max_delay_ms),
         "--torch-threads", str(cfg.threads), "--poll-interval-s", "0",
+        "--inline-forward" if cfg.inline else "--no-inline-forward",
     ]  # fmt: skip
     with subprocess_server(args, f"http://127.0.0.1:{port}/readyz", {}):
         session = zenoh.open(
@@ -155,19 +165,47 @@ def images_of(n: int, size: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
-def ceiling_rows(repo: Path, cfg: Config) -> list[Row]:
-    encoder = load_version(version_path(repo, "bench", 1)).encoder
-    rows = []
-    for precision in cfg.precisions:
-        for batch in cfg.batch_sizes:
-            images = images_of(batch, cfg.image_size)
+class Ceiling:
+    """`encoder(images)` in this process at each (precision, batch); every measurement is kept."""
 
-            def forward(images: np.ndarray = images, bf16: bool = precision == "bf16") -> np.ndarray:
-                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    return encoder(torch.from_numpy(images)).float().numpy()
+    def __init__(self, repo: Path, cfg: Config) -> None:
+        self.encoder = load_version(version_path(repo, "bench", 1)).encoder
+        self.cfg = cfg
+        self.measured: dict[tuple[str, int], list[Row]] = {}
 
-            rows.append(measure("ceiling", precision, batch, forward, cfg.seconds))
-    return rows
+    def measure(self, precision: str, batch: int) -> Row:
+        images = images_of(batch, self.cfg.image_size)
+        bf16 = precision == "bf16"
+
+        def forward() -> np.ndarray:
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                return self.encoder(torch.from_numpy(images)).float().numpy()
+
+        row = measure("ceiling", precision, batch, forward, self.cfg.seconds)
+        self.measured.setdefault((precision, batch), []).append(row)
+        return row
+
+    def rows(self) -> list[Row]:
+        """One row per (precision, batch): the median of every measurement of it."""
+        out = []
+        for rows in self.measured.values():
+            med = median_row(rows)
+            med.ratio = 1.0
+            out.append(med)
+        return out
+
+
+def interleaved(
+    ceiling: Ceiling, path: str, precision: str, batch: int, call: Callable[[], Any], cfg: Config
+) -> Row:
+    """`repeats` x (the ceiling, then the row); ratios against the ceiling measured just before."""
+    rows, ceilings = [], []
+    for _ in range(cfg.repeats):
+        ceilings.append(ceiling.measure(precision, batch))
+        row = measure(path, precision, batch, call, cfg.seconds)
+        row.ratio = row.images_per_s / ceilings[-1].images_per_s
+        rows.append(row)
+    return median_row(rows, ceilings)
 
 
 def bf16_error(repo: Path, cfg: Config) -> dict[str, float]:
@@ -188,7 +226,9 @@ def bf16_error(repo: Path, cfg: Config) -> dict[str, float]:
     }
 
 
-def path_rows(port: int, session: Any, cfg: Config, precision: str, paths: list[str]) -> list[Row]:
+def path_rows(
+    ceiling: Ceiling, port: int, session: Any, cfg: Config, precision: str, paths: list[str]
+) -> list[Row]:
     rows = []
     for batch in cfg.batch_sizes:
         images = images_of(batch, cfg.image_size)
@@ -199,11 +239,11 @@ def path_rows(port: int, session: Any, cfg: Config, precision: str, paths: list[
                 def query(payload: bytes = payload) -> np.ndarray:
                     return zenoh_embed(session, payload)
 
-                rows.append(measure(path, precision, batch, query, cfg.seconds))
+                rows.append(interleaved(ceiling, path, precision, batch, query, cfg))
                 continue
             call, close = http_calls(port, path, images)
             try:
-                rows.append(measure(path, precision, batch, call, cfg.seconds))
+                rows.append(interleaved(ceiling, path, precision, batch, call, cfg))
             finally:
                 close()
     return rows
@@ -215,47 +255,69 @@ def machine() -> dict[str, Any]:
     flags = next((ln for ln in cpuinfo if ln.startswith("flags")), "")
     return {
         "cpu": cpu, "cores": os.cpu_count(), "amx": "amx_bf16" in flags, "torch": torch.__version__,
-        "python": platform.python_version(), "load_avg_at_start": os.getloadavg(),
+        "python": platform.python_version(), "load_avg_at_start": load_avg(),
     }  # fmt: skip
 
 
-def print_table(title: str, rows: list[Row]) -> None:
+def load_avg() -> tuple[float, float, float]:
+    one, five, fifteen = os.getloadavg()
+    return round(one, 2), round(five, 2), round(fifteen, 2)
+
+
+def print_table(title: str, rows: list[Row], ceiling_label: str = "ceil p50") -> None:
     print(
-        f"\n{title}\n{'path':<14} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'ratio':>6}"
+        f"\n{title}\n{'path':<14} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
+        f"{'ratio':>6} {'repeats':<17} {ceiling_label:>8}"
     )
     for r in rows:
         ratio = f"{r.ratio:.2f}" if r.ratio is not None else ""
+        spread = "/".join(f"{x:.2f}" for x in r.ratios)
+        ceil = f"{r.ceiling_p50_ms:.2f}" if r.ceiling_p50_ms is not None else ""
         print(
-            f"{r.path:<14} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} {r.p99_ms:>8.2f} {ratio:>6}"
+            f"{r.path:<14} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} "
+            f"{r.p99_ms:>8.2f} {ratio:>6} {spread:<17} {ceil:>8}"
         )
 
 
 def run(cfg: Config) -> dict[str, Any]:
     torch.set_num_threads(cfg.threads)
     info = machine()
+    print(f"load average at start: {info['load_avg_at_start']}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         repo = Path(tmp) / "models"
         config = EncoderConfig(image_size=cfg.image_size, channels=(32, 32, 32, 32), strides=(2, 2, 1, 1))
         torch.manual_seed(0)
         save_version(repo, "bench", build_encoder(config), config, method="dpn")
-        rows = ceiling_rows(repo, cfg)
+        ceiling = Ceiling(repo, cfg)
+        served: list[Row] = []
         for precision in cfg.precisions:
             with dpn_serve(repo, cfg, precision, max(64, max(cfg.batch_sizes))) as (port, session):
-                rows += path_rows(port, session, cfg, precision, ["http-json", "http-npy", "zenoh"])
+                served += path_rows(
+                    ceiling, port, session, cfg, precision, ["http-json", "http-npy", "zenoh"]
+                )
             if cfg.litserve:
                 with litserve(repo, cfg, precision, 1) as port:
-                    rows += path_rows(port, None, cfg, precision, ["litserve-png", "litserve-npy"])
-        ceiling = {(r.precision, r.batch): r.images_per_s for r in rows if r.path == "ceiling"}
-        for r in rows:
-            r.ratio = r.images_per_s / ceiling[(r.precision, r.batch)]
+                    served += path_rows(ceiling, port, None, cfg, precision, ["litserve-png", "litserve-npy"])
+        order = {
+            (p, b): i for i, (p, b) in enumerate((p, b) for p in cfg.precisions for b in cfg.batch_sizes)
+        }
+        rows = sorted(ceiling.rows() + served, key=lambda r: order[(r.precision, r.batch)])
         batching = batching_rows(repo, cfg)
         error = bf16_error(repo, cfg)
+    info["load_avg_at_end"] = load_avg()
     print(f"machine: {info}")
-    print_table("paths (ratio = images/s over the in-process ceiling at the same batch and precision)", rows)
     print_table(
-        f"dynamic batching, {cfg.clients} concurrent single-image clients (ratio = over 'off')", batching
+        f"paths (ratio = images/s over the in-process ceiling measured just before, at the same batch "
+        f"and precision; median of {cfg.repeats} repeats, each repeat's ratio listed)",
+        rows,
+    )
+    print_table(
+        f"dynamic batching, {cfg.clients} concurrent single-image clients (ratio = over 'off', "
+        f"median of {cfg.repeats} alternating repeats)",
+        batching,
     )
     print(f"\nbf16 autocast vs fp32 embeddings: {error}")
+    print(f"load average: {info['load_avg_at_start']} at start, {info['load_avg_at_end']} at end")
     return {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "machine": info, "rows": [asdict(r) for r in rows], "batching": [asdict(r) for r in batching],
@@ -264,26 +326,41 @@ def run(cfg: Config) -> dict[str, Any]:
 
 
 def batching_rows(repo: Path, cfg: Config) -> list[Row]:
+    """Per precision, the "off" and "on" servers run side by side; repeats alternate off, on."""
     image = images_of(1, cfg.image_size)[0]
     rows: list[Row] = []
     for precision in cfg.precisions:
-        for label, max_batch in (("off", 1), ("on", 64)):
-            with dpn_serve(repo, cfg, precision, max_batch) as (port, session):
-                for path in ("http-npy", "zenoh"):
-                    if path == "zenoh":
-                        lat, elapsed = concurrent_zenoh(session, image, cfg.clients, cfg.seconds)
-                    else:
-                        lat, elapsed = concurrent_http(port, path, image, cfg.clients, cfg.seconds)
-                    rows.append(summarize(f"{path} {label}", precision, 1, lat, elapsed))
-        for label, max_batch in (("off", 1), ("on", 16)):
-            if not cfg.litserve:
-                break
-            with litserve(repo, cfg, precision, max_batch) as port:
-                lat, elapsed = concurrent_http(port, "litserve-npy", image, cfg.clients, cfg.seconds)
-                rows.append(summarize(f"litserve {label}", precision, 1, lat, elapsed))
-    for r in rows:
-        off = next(o for o in rows if o.precision == r.precision and o.path == r.path.replace(" on", " off"))
-        r.ratio = r.images_per_s / off.images_per_s
+        with ExitStack() as stack:
+            dpn = {
+                label: stack.enter_context(dpn_serve(repo, cfg, precision, max_batch))
+                for label, max_batch in (("off", 1), ("on", 64))
+            }
+            lit = {}
+            if cfg.litserve:
+                lit = {
+                    label: stack.enter_context(litserve(repo, cfg, precision, max_batch))
+                    for label, max_batch in (("off", 1), ("on", 16))
+                }
+            runs: dict[str, list[Row]] = {}
+            for _ in range(cfg.repeats):
+                for label, (port, session) in dpn.items():
+                    for path in ("http-npy", "zenoh"):
+                        if path == "zenoh":
+                            lat, elapsed = concurrent_zenoh(session, image, cfg.clients, cfg.seconds)
+                        else:
+                            lat, elapsed = concurrent_http(port, path, image, cfg.clients, cfg.seconds)
+                        name = f"{path} {label}"
+                        runs.setdefault(name, []).append(summarize(name, precision, 1, lat, elapsed))
+                for label, port in lit.items():
+                    lat, elapsed = concurrent_http(port, "litserve-npy", image, cfg.clients, cfg.seconds)
+                    name = f"litserve {label}"
+                    runs.setdefault(name, []).append(summarize(name, precision, 1, lat, elapsed))
+            for name, reps in runs.items():
+                # Each "on" repeat over the "off" repeat run just before it.
+                off = runs[name.replace(" on", " off")]
+                for on_rep, off_rep in zip(reps, off, strict=True):
+                    on_rep.ratio = on_rep.images_per_s / off_rep.images_per_s
+                rows.append(median_row(reps))
     return rows
 
 

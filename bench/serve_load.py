@@ -10,7 +10,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,27 @@ class Row:
     p99_ms: float
     calls: int
     ratio: float | None = None
+    # Interleaved rows: the ceiling measured right before each repeat, and each repeat's ratio.
+    ceiling_images_per_s: float | None = None
+    ceiling_p50_ms: float | None = None
+    ratios: list[float] = field(default_factory=list)
+
+
+def median_row(rows: list[Row], ceilings: list[Row] | None = None) -> Row:
+    """The median over repeats of one row; `ratios` (and the ceiling's figures, if any) kept."""
+    first = rows[0]
+    med = Row(
+        first.path, first.precision, first.batch,
+        float(np.median([r.images_per_s for r in rows])), float(np.median([r.p50_ms for r in rows])),
+        float(np.median([r.p99_ms for r in rows])), sum(r.calls for r in rows),
+    )  # fmt: skip
+    med.ratios = [r.ratio for r in rows if r.ratio is not None]
+    if med.ratios:
+        med.ratio = float(np.median(med.ratios))
+    if ceilings:
+        med.ceiling_images_per_s = float(np.median([c.images_per_s for c in ceilings]))
+        med.ceiling_p50_ms = float(np.median([c.p50_ms for c in ceilings]))
+    return med
 
 
 def summarize(path: str, precision: str, batch: int, latencies: list[float], elapsed: float) -> Row:

@@ -11,6 +11,12 @@ was shared, or more blocks are already queued). A lone sequential caller would o
 `max_delay_ms` on every request for nothing; under load, passes are shared and the wait fills them.
 At most `max_queue_images` images wait at any time: beyond that `submit` answers 503 at once, so a
 flood costs a refusal, not memory.
+
+Inline forward (`submit(..., inline=True)`, for callers that own a thread and block on the result:
+the Zenoh workers, when the `inline_forward` setting is on): when nothing is queued and no pass is
+running, the caller runs the pass itself, saving two thread hand-offs (caller -> batcher -> caller)
+on a lone request. Every pass, inline or not, holds `_model_lock`, so passes never overlap; anything
+that arrives meanwhile queues and is batched as before. The event loop must never pass `inline=True`: the pass would block it.
 """
 
 from __future__ import annotations
@@ -51,9 +57,11 @@ class Batcher:
         self._carry: Block | None = None
         self._queued = 0  # images submitted and not yet taken into a pass
         self._queued_lock = threading.Lock()
+        self._model_lock = threading.Lock()  # held by every forward pass: passes never overlap
         self._last_shared = True  # the first burst is assumed concurrent
         self._thread = threading.Thread(target=self._run, name="dpn-batcher", daemon=True)
         self.passes = 0  # forward passes run (tests compare it with the number of requests)
+        self.inline_passes = 0  # of which run in the caller's thread
 
     def start(self) -> None:
         self._thread.start()
@@ -62,13 +70,28 @@ class Batcher:
         self._queue.put(None)
         self._thread.join(timeout=30)
 
-    def submit(self, served: ServedVersion, images: np.ndarray) -> Future[np.ndarray]:
-        """Queue `images` for `served`; the future resolves to their float32 embeddings [n, D]."""
+    def submit(self, served: ServedVersion, images: np.ndarray, inline: bool = False) -> Future[np.ndarray]:
+        """Queue `images` for `served`; the future resolves to their float32 embeddings [n, D].
+
+        With `inline`, an idle batcher lets this thread run the pass at once, and the future comes
+        back done. Only for threads that may block for a pass (never the event loop).
+        """
         future: Future[np.ndarray] = Future()
         if not self._thread.is_alive():
             future.set_exception(RuntimeError("the batcher is not running"))
             return future
         n = len(images)
+        block = Block(served, images, future)
+        with self._queued_lock:
+            # Idle: nothing waits (carried and in-pass blocks count until taken) and no pass runs.
+            # The lock is only tried, never waited for, under _queued_lock.
+            idle = inline and self._queued == 0 and self._model_lock.acquire(blocking=False)
+        if idle:
+            try:
+                self._forward_locked([block], inline=True)
+            finally:
+                self._model_lock.release()
+            return future
         with self._queued_lock:
             if self._queued + n > self.max_queue_images:
                 self.metrics.overloaded.inc()
@@ -78,7 +101,7 @@ class Batcher:
                     f"{self.max_queue_images}); retry later",
                 )
             self._queued += n
-        self._queue.put(Block(served, images, future))
+        self._queue.put(block)
         return future
 
     def _taken(self, block: Block) -> None:
@@ -123,6 +146,10 @@ class Batcher:
                         self._taken(block)
 
     def _forward(self, group: list[Block]) -> None:
+        with self._model_lock:
+            self._forward_locked(group)
+
+    def _forward_locked(self, group: list[Block], inline: bool = False) -> None:
         served = group[0].served
         live = [b for b in group if b.future.set_running_or_notify_cancel()]
         if not live:
@@ -137,6 +164,7 @@ class Batcher:
                 block.future.set_exception(exc)
             return
         self.passes += 1
+        self.inline_passes += inline
         label = served.name
         self.metrics.forward_latency.labels(label).observe(time.perf_counter() - start)
         self.metrics.batch_images.labels(label).observe(len(images))

@@ -86,10 +86,14 @@ class Inference:
             )
         return images
 
-    def start_embed(self, images: np.ndarray, served: ServedVersion) -> EmbedJob:
-        """`served` comes from `registry.resolve` (which may load a pinned version: slow)."""
+    def start_embed(self, images: np.ndarray, served: ServedVersion, inline: bool = False) -> EmbedJob:
+        """`served` comes from `registry.resolve` (which may load a pinned version: slow).
+
+        `inline`: the caller's thread may run the pass itself when the batcher is idle
+        (`Batcher.submit`); never from the event loop.
+        """
         self.check_images(images, served)
-        return EmbedJob(served, self.batcher.submit(served, images))
+        return EmbedJob(served, self.batcher.submit(served, images, inline))
 
     def start_reward(
         self,
@@ -97,6 +101,7 @@ class Inference:
         served: ServedVersion,
         goal_id: str | None = None,
         goal_image: np.ndarray | None = None,
+        inline: bool = False,
     ) -> RewardJob:
         if (goal_id is None) == (goal_image is None):
             raise ServiceError(400, "give exactly one of goal_id and goal_image")
@@ -109,7 +114,9 @@ class Inference:
             goal_image = goal.image
             cached = served.goal_embedding(goal)
             if cached is not None:
-                return RewardJob(served, self.batcher.submit(served, images), len(images), cached, None)
+                return RewardJob(
+                    served, self.batcher.submit(served, images, inline), len(images), cached, None
+                )
         assert goal_image is not None
         what = f"goal {goal_id!r}" if goal_id is not None else "goal_image"
         goal_batch = goal_image[None] if goal_image.ndim == 3 else goal_image
@@ -118,4 +125,4 @@ class Inference:
             raise ServiceError(400, f"{what} must be one image, got {len(goal_batch)}")
         # The goal rides in the same forward pass as the observations.
         rows = np.concatenate([images, goal_batch])
-        return RewardJob(served, self.batcher.submit(served, rows), len(images), None, goal)
+        return RewardJob(served, self.batcher.submit(served, rows, inline), len(images), None, goal)

@@ -4,6 +4,7 @@ and a liveliness token.
 Payloads follow docs/wire.md (DPN tensor frames, JSON attachments). Zenoh calls the queryable
 callbacks on its own threads, which must not block; each query is handed to a small pool whose
 threads wait on the shared batcher, so concurrent Zenoh and HTTP requests share forward passes.
+When the batcher is idle a worker runs the pass itself (`inline_forward`, saving two hand-offs).
 Every failure is answered with `reply_err` carrying {"status", "detail"} JSON.
 """
 
@@ -190,7 +191,9 @@ class ZenohServer:
         if len(frames) != 1:
             raise ServiceError(400, f"embed takes one frame (uint8 [N, H, W, 3]), got {len(frames)}")
         model, version = _pin(meta)
-        job = self.inference.start_embed(frames[0], self.registry.resolve(model, version))
+        job = self.inference.start_embed(
+            frames[0], self.registry.resolve(model, version), inline=self.settings.inline_forward
+        )
         embeddings = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
         served = job.served
         return encode_frames(embeddings), FRAME_MEDIA_TYPE, {"model": served.name, "version": served.version}
@@ -207,7 +210,9 @@ class ZenohServer:
             raise ServiceError(400, "attachment field 'goal_id' must be a string")
         goal_image = frames[1] if len(frames) == 2 else None
         served = self.registry.resolve(model, version)
-        job = self.inference.start_reward(frames[0], served, goal_id=goal_id, goal_image=goal_image)
+        job = self.inference.start_reward(
+            frames[0], served, goal_id=goal_id, goal_image=goal_image, inline=self.settings.inline_forward
+        )
         rewards, distances = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
         return (
             encode_frames(rewards, distances),
