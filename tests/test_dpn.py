@@ -125,3 +125,79 @@ def test_join_state_feeds_the_start_state_to_the_dynamics(reacher: Path) -> None
     loss, _ = model.loss(batch)
     loss.backward()
     assert model.dynamics[0].weight.shape[1] == model.encoder_config.latent_dim + 2 + 4
+
+
+PLANNER_CASES = [
+    {},  # the tiny preset: relu, residual g, join_state, clipped planner gradients, zero start
+    {"mlp_activation": "silu", "plan_init": "posterior", "horizon": 3},
+    {"mlp_activation": "tanh", "residual_dynamics": False, "horizon": 2, "planner_grad_clip": 0.0},
+    {"join_state": False, "plan_init": "prior", "n_plan_steps": 20},
+    # A clip this small binds for some segments and not others (planner gradients start near 0.01).
+    {"planner_grad_clip": 0.012, "mlp_activation": "silu", "horizon": 2},
+    {"n_plan_steps": 0, "plan_init": "posterior"},
+]
+
+
+def two_planners(config: TrainConfig) -> tuple[DPN, DPN]:
+    """The same weights twice: `plan`'s explicit gradient, and `plan_autograd` (the definition)."""
+    torch.manual_seed(0)
+    fast = DPN(config, action_dim=2, horizon=config.horizon)
+    reference = DPN(config, action_dim=2, horizon=config.horizon)
+    reference.load_state_dict(fast.state_dict())
+    reference.autograd_planner = True
+    return fast, reference
+
+
+@pytest.mark.parametrize("changes", PLANNER_CASES)
+def test_explicit_planner_gives_the_autograd_planners_loss_and_gradients(
+    reacher: Path, changes: dict[str, object]
+) -> None:
+    config = tiny(**changes)
+    batch = batch_of(reacher, horizon=config.horizon)
+    results = []
+    for model in two_planners(config):
+        torch.manual_seed(1)  # the same posterior sample z'(0) for both
+        loss, metrics = model.loss(batch)
+        loss.backward()
+        grads = {name: p.grad for name, p in model.named_parameters()}
+        results.append((loss.detach(), metrics, grads, model.validate(batch)))
+    (loss, metrics, grads, val), (ref_loss, ref_metrics, ref_grads, ref_val) = results
+    torch.testing.assert_close(loss, ref_loss, rtol=1e-5, atol=1e-6)
+    assert metrics == pytest.approx(ref_metrics, rel=1e-5, abs=1e-6)
+    assert val == pytest.approx(ref_val, rel=1e-5, abs=1e-6)
+    assert grads.keys() == ref_grads.keys()
+    for name, ref_grad in ref_grads.items():
+        grad = grads[name]
+        if ref_grad is None:  # e.g. nothing reaches the encoder with n_p = 0
+            assert grad is None, name
+            continue
+        assert grad is not None, name
+        torch.testing.assert_close(grad, ref_grad, rtol=1e-5, atol=1e-6, msg=name)
+
+
+@pytest.mark.parametrize("changes", PLANNER_CASES)
+def test_explicit_planner_matches_autograd_in_float64(changes: dict[str, object]) -> None:
+    # In float64 rounding is out of the way: every first- and second-order term must agree.
+    config = tiny(**changes)
+    fast, reference = (m.double() for m in two_planners(config))
+    gen = torch.Generator().manual_seed(2)
+    b, h, z_dim, x_dim = 8, config.horizon, config.latent_action_dim, config.encoder.latent_dim
+    inputs = [torch.randn(*shape, generator=gen, dtype=torch.float64) for shape in ((b, x_dim),) * 2]
+    inputs += [
+        torch.randn(b, h, z_dim, generator=gen, dtype=torch.float64),
+        torch.randn(b, 4, generator=gen, dtype=torch.float64),
+    ]
+    weights = torch.randn(b, h, z_dim, generator=gen, dtype=torch.float64)
+    results = []
+    for model in (fast, reference):
+        x_start, x_goal, z0, state = (t.clone().requires_grad_(True) for t in inputs)
+        plan = model.plan(x_start, x_goal, z0, create_graph=True, state=state)
+        wrt = [x_start, x_goal, z0, state, *model.dynamics.parameters(), model.alphas]
+        grads = torch.autograd.grad((plan.z * weights).sum(), wrt, allow_unused=True)
+        results.append((plan, grads))
+    (plan, grads), (ref_plan, ref_grads) = results
+    for got, want in zip((*plan, *grads), (*ref_plan, *ref_grads), strict=True):
+        if want is None:
+            assert got is None or not got.any()
+            continue
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)

@@ -146,15 +146,16 @@ def test_resume_without_state_is_a_usage_error(
 
 @pytest.mark.slow
 def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Fails if DPN collapses to predicting the mean action again (seed 0, 600 steps; ~45 s on one core).
+    """Fails if DPN collapses to predicting the mean action again (seed 0, 1,500 steps; ~60 CPU s).
 
-    The mean over action dims must fall below 0.8 of the floor: a collapsed run sits at ~1.0 in
-    every dim. At this budget the shoulder is learned (0.23) and the elbow not yet (1.05).
+    A collapsed run sits at ~1.0 of the floor in every action dim. At this budget the shoulder is
+    learned and the elbow not yet: seeds 0-3 measured shoulder 0.07-0.10, elbow 0.82-0.91 of the
+    floor (mean 0.46-0.51), so both bars below hold with a margin for every seed tried, not one.
     """
     torch.set_num_threads(1)
     data = tmp_path_factory.mktemp("learn") / "reacher"
     assert (
-        sim.collect.main(["--env", "reacher", "--episodes", "200", "--size", "32", "--out", str(data)]) == 0
+        sim.collect.main(["--env", "reacher", "--episodes", "500", "--size", "32", "--out", str(data)]) == 0
     )
     tmp = data.parent
     # CPU time, not wall time: the budget is the work done, which other load on the machine does not change.
@@ -176,4 +177,5 @@ def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.
     metrics = load_version(version_path(tmp / "m", "dpn", 1)).manifest.validation_metrics
     ratios = np.array([metrics["action_mse_d0_over_floor"], metrics["action_mse_d1_over_floor"]])
     assert ratios.mean() < 0.8, ratios
+    assert ratios.min() < 0.5, ratios
     assert cpu_seconds < 90, cpu_seconds

@@ -150,14 +150,15 @@ _CPU = TrainConfig(
     plan_init="zero",
 )
 
+# 1,500 steps: at 600 the first joint was learned by 2 of 4 seeds, at 1,500 by 4 of 4 (~60 CPU s, issue 4).
 _TINY = dataclasses.replace(
     _CPU,
     preset="tiny",
-    steps=600,
-    val_every=200,
+    steps=1500,
+    val_every=500,
     val_segments=128,
     log_every=20,
-    save_every=200,
+    save_every=500,
 )
 
 PRESETS: dict[str, TrainConfig] = {"paper": _PAPER, "cpu": _CPU, "tiny": _TINY}

@@ -120,9 +120,9 @@ class _LossModule(nn.Module):
 def wrap(method: Method, device: torch.device, rank: Rank) -> LossFn:
     """The loss to call each step: the method's own, or DDP's (which averages gradients in backward).
 
-    DPN's planner calls torch.autograd.grad(create_graph=True) inside the loss; that only asks for
-    gradients w.r.t. the latent actions, so DDP's per-parameter hooks fire once, in the outer
-    backward, and the second-order graph is untouched (tests/test_distributed.py checks the ranks
+    DPN's planner differentiates L_plan w.r.t. the latent actions inside the loss (explicitly, or
+    with torch.autograd.grad in `plan_autograd`); neither asks for parameter gradients, so DDP's
+    per-parameter hooks fire once, in the outer backward, and the second-order graph is untouched (tests/test_distributed.py checks the ranks
     end with identical weights).
     """
     if not rank.distributed:
