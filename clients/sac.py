@@ -38,6 +38,9 @@ from clients.wrappers import EnvRewardVecEnv, NegDistanceVecEnv, RewardTransform
 
 log = logging.getLogger("clients.sac")
 
+DISTRACTOR = "distractor_displacement"
+"""The `info` key of envs whose task has a distractor (pusher): evaluations also report its final value."""
+
 
 @dataclass
 class Config:
@@ -110,16 +113,20 @@ class Evaluation(BaseCallback):
         self.envs.seed(self.seed)
         obs = self.envs.reset()
         final = np.full(self.envs.num_envs, np.nan)
+        distractor = np.full(self.envs.num_envs, np.nan)
         while np.isnan(final).any():
             actions, _ = self.model.predict(obs, deterministic=True)  # type: ignore[arg-type]
             obs, _, dones, infos = self.envs.step(actions)
             for i in np.flatnonzero(dones):
                 if np.isnan(final[i]):
                     final[i] = infos[i]["goal_distance"]
+                    distractor[i] = infos[i].get(DISTRACTOR, np.nan)
         row = {
             "timesteps": float(self.num_timesteps),
             "final_goal_distance": float(final.mean()),
             "final_goal_distance_std": float(final.std()),
+            # How far the policy moved what it should have left alone (pusher); None without a distractor.
+            f"final_{DISTRACTOR}": None if np.isnan(distractor).all() else float(np.nanmean(distractor)),
             "model_version": float(self.versions() or 0),
         }
         self.results.append(row)
@@ -276,7 +283,14 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
             ["timesteps", "env", "final_goal_distance", "return", "env_return_last", "model_version"],
         )
         eval_writer = csv.DictWriter(
-            eval_file, ["timesteps", "final_goal_distance", "final_goal_distance_std", "model_version"]
+            eval_file,
+            [
+                "timesteps",
+                "final_goal_distance",
+                "final_goal_distance_std",
+                f"final_{DISTRACTOR}",
+                "model_version",
+            ],
         )
         train_writer.writeheader()
         eval_writer.writeheader()
@@ -317,6 +331,7 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
     result = {
         "final_goal_distance": final["final_goal_distance"],
         "final_goal_distance_std": final["final_goal_distance_std"],
+        f"final_{DISTRACTOR}": final[f"final_{DISTRACTOR}"],
         "steps": int(model.num_timesteps),
         "seconds": round(time.monotonic() - started, 1),
         "model_version": version(),

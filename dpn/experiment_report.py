@@ -20,6 +20,7 @@ import numpy as np
 from dpn.experiment_plan import DONE, ORACLE, ExperimentConfig, Plan, Run, write_json
 
 TABLE_COLUMN = "final true distance (m)"
+DISTRACTOR_COLUMN = "distractor moved (m)"
 REWARD_WORDS = {
     "paper": "the served reward -exp(Huber distance), as in the paper",
     "neg-distance": "-Huber distance from the service's reply (not the paper's -exp)",
@@ -61,6 +62,7 @@ def run_records(out: Path, runs: Sequence[Run]) -> list[dict[str, Any]]:
         records.append({
             "method": run.method, "task": run.task, "seed": run.seed,
             "final_true_distance": done["result"]["final_goal_distance"],
+            "final_distractor_displacement": done["result"].get("final_distractor_displacement"),
             "steps": done["result"]["steps"], "seconds": done["result"]["seconds"],
             "transport": done["spec"]["transport"], "model_version": done["spec"]["version"],
             "reward_transform": done["spec"].get("reward_transform"),
@@ -82,8 +84,11 @@ def method_summary(rows: Sequence[str], records: Sequence[dict[str, Any]]) -> di
             mean_sem([r["curve"]["true_distance"][r["curve"]["env_steps"].index(s)] for r in mine])
             for s in common
         ]
+        moved = [r["final_distractor_displacement"] for r in mine]
+        moved_mean, moved_sem = mean_sem(moved) if moved and None not in moved else (None, None)
         summary[row] = {
             "final_true_distance_mean": mean, "final_true_distance_sem": sem, "runs": len(mine),
+            "final_distractor_displacement_mean": moved_mean, "final_distractor_displacement_sem": moved_sem,
             "curve": {"env_steps": common, "mean": [p[0] for p in points], "sem": [p[1] for p in points]},
         }  # fmt: skip
     return summary
@@ -135,13 +140,23 @@ def markdown(
         f"Reward of the learned metrics' SAC runs: {REWARD_WORDS[cfg.reward_transform]} "
         f"(`--reward-transform {cfg.reward_transform}`); `oracle`: the env's reward, -true distance.",
         "",
-        f"| method | {TABLE_COLUMN} | runs | model version | steps trained |",
-        "|---|---:|---:|---:|---:|",
+    ]
+    # A distractor column only where the env reports one (pusher): moving it is what a metric that
+    # attends to the wrong object does.
+    distractor = any(s["final_distractor_displacement_mean"] is not None for s in summary.values())
+    extra = f" {DISTRACTOR_COLUMN} |" if distractor else ""
+    lines += [
+        f"| method | {TABLE_COLUMN} |{extra} runs | model version | steps trained |",
+        "|---|---:|" + ("---:|" if distractor else "") + "---:|---:|---:|",
     ]
     for row, s in summary.items():
         model = models.get(row)
         version, steps = (model["version"], model["steps_trained"]) if model else ("env reward", "-")
         cell = _fmt(s["final_true_distance_mean"], s["final_true_distance_sem"])
+        if distractor:
+            moved = s["final_distractor_displacement_mean"]
+            moved_cell = "-" if moved is None else _fmt(moved, s["final_distractor_displacement_sem"])
+            cell += f" | {moved_cell}"
         lines.append(f"| {row} | {cell} | {s['runs']} | {version} | {steps} |")
     lines += [
         "",

@@ -19,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from dpn.experiment_plan import DONE, PROGRESS, SPEC, write_json
 
+DISTRACTOR_KEY = "final_distractor_displacement"  # clients.sac's result key (pusher; None elsewhere)
 ROLLOUT_SEED_OFFSET = 20_000  # away from the training (seed) and evaluation (seed + 10000) env seeds
 
 
@@ -109,7 +110,7 @@ def run(folder: Path) -> dict[str, Any]:
     ]  # fmt: skip
     result = train(config, callbacks)
     keys = ("final_goal_distance", "final_goal_distance_std", "steps", "seconds", "reward_transform")
-    summary = {k: result[k] for k in keys}
+    summary = {k: result[k] for k in keys} | {DISTRACTOR_KEY: result.get(DISTRACTOR_KEY)}
     write_json(folder / DONE, {"spec": spec, "result": {**summary, "model_version": result["model_version"]}})
     return result
 

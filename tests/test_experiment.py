@@ -172,3 +172,29 @@ def test_demo_is_a_small_cpu_experiment_of_dpn_against_pixel() -> None:
     assert cfg.reward_transform == "neg-distance"  # the demo: -distance (DPN's scale; see dpn/demo.py)
     assert {"dpn", "pixel"} <= set(plan.methods) and plan.rows[-1] == "oracle"
     assert len(plan.tasks) * len(plan.seeds) * len(plan.rows) <= 6  # sized for 2 cores in < 20 min
+
+
+@pytest.mark.parametrize("moved", [[0.01, 0.03], [None, None]])
+def test_table_has_a_distractor_column_only_where_runs_report_one(moved: list[float | None]) -> None:
+    from dpn.experiment_plan import ExperimentConfig, make_plan
+    from dpn.experiment_report import DISTRACTOR_COLUMN, markdown, method_summary
+
+    cfg = ExperimentConfig(env="pusher", methods="dpn", oracle=False, tasks="0", seeds="0,1")
+    curve = {"env_steps": [1000], "true_distance": [0.1]}
+    records = [
+        {"method": "dpn", "final_true_distance": d, "final_distractor_displacement": m, "curve": curve,
+         "transport": "zenoh"}
+        for d, m in zip([0.10, 0.20], moved, strict=True)
+    ]  # fmt: skip
+    summary = method_summary(["dpn"], records)
+    dataset = {"episodes": 1, "length": 1, "image_size": 48, "seed": 0, "fingerprint": "f"}
+    models = {"dpn": {"version": 1, "steps_trained": 5}}
+    table = markdown(cfg, make_plan(cfg), models, summary, {}, dataset, records)
+    header = next(line for line in table.splitlines() if line.startswith("| method"))
+    if moved[0] is None:
+        assert (
+            DISTRACTOR_COLUMN not in header and summary["dpn"]["final_distractor_displacement_mean"] is None
+        )
+    else:
+        assert DISTRACTOR_COLUMN in header
+        assert "| dpn | 0.1500 ± 0.0500 | 0.0200 ± 0.0100 | 2 | 1 | 5 |" in table

@@ -103,3 +103,21 @@ def test_oracle_run_from_the_command_line(tmp_path: Path, capsys: Any) -> None:
     result = json.loads((out / "result.json").read_text())
     assert result["steps"] == 100 and result["model_version"] is None
     assert len(rows(out / "train.csv")) == 2  # two 50-step episodes
+
+
+@pytest.mark.parametrize(("env", "has_distractor"), [("pusher", True), ("reacher", False)])
+def test_evaluation_reports_the_distractor_where_the_env_has_one(
+    tmp_path: Path, env: str, has_distractor: bool
+) -> None:
+    """Pusher's evaluations say how far the distractor moved (the paper's claim is about it); others say None."""
+    out = tmp_path / env
+    argv = ["--env", env, "--reward", "env", "--steps", "100", "--learning-starts", "100"]
+    argv += ["--eval-episodes", "2", "--eval-every", "100", "--buffer-size", "500", "--out", str(out)]
+    assert sac.main(argv) == 0
+    moved = json.loads((out / "result.json").read_text())["final_distractor_displacement"]
+    column = [r["final_distractor_displacement"] for r in rows(out / "eval.csv")]
+    if has_distractor:
+        assert isinstance(moved, float) and moved >= 0.0
+        assert float(column[-1]) == pytest.approx(moved)
+    else:
+        assert moved is None and set(column) == {""}
