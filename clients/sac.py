@@ -107,9 +107,9 @@ class Evaluation(BaseCallback):
         self.envs = make_vec_env(config.env, config.task, 64, config.eval_episodes, render=False)
         self.seed = config.seed + 10_000
         self.next_at = self.every
-        self.results: list[dict[str, float]] = []
+        self.results: list[dict[str, float | None]] = []
 
-    def evaluate(self) -> dict[str, float]:
+    def evaluate(self) -> dict[str, float | None]:
         self.envs.seed(self.seed)
         obs = self.envs.reset()
         final = np.full(self.envs.num_envs, np.nan)
