@@ -21,7 +21,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -328,8 +330,17 @@ class Experiment:
             raise StageError(f"{len(failed)} of {len(finished)} jobs failed; rerun to retry them:\n{details}")
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str]) -> int:
     cfg = tyro.cli(ExperimentConfig, args=argv, prog="dpn experiment")
+    # `kill` (SIGTERM) stops it as Ctrl-C does: the running jobs and the service are stopped, not
+    # orphaned. Background jobs of a non-interactive shell start with SIGINT ignored, so SIGTERM is
+    # what schedulers and `timeout` send.
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
     try:
         return Experiment(cfg).run()
     except UsageError as exc:

@@ -198,3 +198,37 @@ def test_table_has_a_distractor_column_only_where_runs_report_one(moved: list[fl
     else:
         assert DISTRACTOR_COLUMN in header
         assert "| dpn | 0.1500 ± 0.0500 | 0.0200 ± 0.0100 | 2 | 1 | 5 |" in table
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    """PIDs whose command line contains `text` (from /proc; Linux)."""
+    pids = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if text in cmdline.read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                pids.append(int(cmdline.parent.name))
+        except OSError:  # the process ended while we looked
+            continue
+    return pids
+
+
+def test_sigterm_stops_the_runs_and_the_service_and_leaves_no_orphans(tmp_path: Path) -> None:
+    """`kill` mid-experiment behaves like Ctrl-C: exit 130, every subprocess it started gone."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    argv = [*TINY, "--methods", "dpn", "--rl-steps", "5000", "--out", str(out)]
+    process = subprocess.Popen([sys.executable, "-m", "dpn", "experiment", *argv], stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 180
+    while not list(out.glob("runs/*/task0/seed0/progress.txt")):  # SAC runs are going
+        assert process.poll() is None and time.monotonic() < deadline, "no SAC run started"
+        time.sleep(0.5)
+    children = [pid for pid in _processes_mentioning(str(out)) if pid != process.pid]
+    assert children, "expected the service and SAC runs as subprocesses"
+    process.terminate()
+    assert process.wait(timeout=60) == 130
+    assert b"interrupted" in (process.stderr.read() if process.stderr else b"")
+    time.sleep(1)
+    assert _processes_mentioning(str(out)) == []
