@@ -339,8 +339,9 @@ def main(argv: list[str]) -> int:
     # `kill` (SIGTERM) stops it as Ctrl-C does: the running jobs and the service are stopped, not
     # orphaned. Background jobs of a non-interactive shell start with SIGINT ignored, so SIGTERM is
     # what schedulers and `timeout` send.
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _interrupt)
+    # Restored on return, so a caller that runs it in-process (tests, `dpn demo`) keeps its own handler.
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if in_main_thread else None
     try:
         return Experiment(cfg).run()
     except UsageError as exc:
@@ -352,3 +353,6 @@ def main(argv: list[str]) -> int:
     except KeyboardInterrupt:
         print("\ndpn experiment: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
