@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from service_helpers import (
-    MODEL,
+    cycle_versions,
     direct_embeddings,
     free_port,
     images,
     make_repo,
+    possible_versions,
     running,
     settings_for,
     zenoh_peer,
@@ -37,16 +38,6 @@ from metric.wire import (
 
 CLIENTS = 8
 SWAPS = 20
-
-
-def possible_versions(activations: list[tuple[float, float, int]], start: float, end: float) -> set[int]:
-    """Versions that may have been active during [start, end], given (call start, call end, version)."""
-    possible = set()
-    for i, (a_start, _, version) in enumerate(activations):
-        replaced_before = i + 1 < len(activations) and activations[i + 1][1] < start
-        if a_start <= end and not replaced_before:
-            possible.add(version)
-    return possible
 
 
 def test_swaps_under_load_fail_no_request_and_label_every_reply(tmp_path: Path) -> None:
@@ -123,16 +114,8 @@ def test_swaps_under_load_fail_no_request_and_label_every_reply(tmp_path: Path) 
             t.start()
         try:
             time.sleep(0.5)  # every client is in its loop (Zenoh routes are up) before the first swap
-            with server.client() as admin:
-                for i in range(SWAPS):
-                    version = (1, 2, 3)[i % 3]  # forward and back: every third one reloads from disk
-                    start = time.monotonic()
-                    r = admin.post(
-                        f"/v1/models/{MODEL}/activate", json={"version": version}, headers=server.admin()
-                    )
-                    assert r.status_code == 200, r.text
-                    activations.append((start, time.monotonic(), version))
-                    time.sleep(0.05)
+            # forward and back: every third one reloads from disk
+            cycle_versions(server, SWAPS, activations)
         finally:
             stop.set()
             for t in threads:

@@ -121,6 +121,33 @@ def running(settings: Settings, wait_ready: bool = True) -> Iterator[Server]:
         thread.join(timeout=30)
 
 
+Activation = tuple[float, float, int]  # (activate call start, call end, version)
+
+
+def cycle_versions(
+    server: Server, swaps: int, activations: list[Activation], versions: tuple[int, ...] = (1, 2, 3)
+) -> None:
+    """Activate `versions` in turn `swaps` times over HTTP (forward and back), recording each call."""
+    with server.client() as admin:
+        for i in range(swaps):
+            version = versions[i % len(versions)]
+            start = time.monotonic()
+            r = admin.post(f"/v1/models/{MODEL}/activate", json={"version": version}, headers=server.admin())
+            assert r.status_code == 200, r.text
+            activations.append((start, time.monotonic(), version))
+            time.sleep(0.05)
+
+
+def possible_versions(activations: list[Activation], start: float, end: float) -> set[int]:
+    """Versions that may have been active during [start, end], given the recorded activations."""
+    possible = set()
+    for i, (a_start, _, version) in enumerate(activations):
+        replaced_before = i + 1 < len(activations) and activations[i + 1][1] < start
+        if a_start <= end and not replaced_before:
+            possible.add(version)
+    return possible
+
+
 def wait_until(condition: Any, what: str, timeout: float = 20.0) -> None:
     deadline = time.monotonic() + timeout
     while not condition():

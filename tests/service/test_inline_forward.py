@@ -15,10 +15,12 @@ import torch
 from service_helpers import (
     MODEL,
     Server,
+    cycle_versions,
     direct_embeddings,
     free_port,
     images,
     make_repo,
+    possible_versions,
     running,
     settings_for,
     wait_until,
@@ -196,16 +198,7 @@ def test_swaps_under_zenoh_load_answer_with_an_active_version(zserver: tuple[Ser
         t.start()
     try:
         time.sleep(0.5)
-        with server.client() as admin:
-            for i in range(9):
-                version = (1, 2, 3)[i % 3]
-                start = time.monotonic()
-                r = admin.post(
-                    f"/v1/models/{MODEL}/activate", json={"version": version}, headers=server.admin()
-                )
-                assert r.status_code == 200, r.text
-                activations.append((start, time.monotonic(), version))
-                time.sleep(0.05)
+        cycle_versions(server, 9, activations)
     finally:
         stop.set()
         for t in threads:
@@ -214,10 +207,5 @@ def test_swaps_under_zenoh_load_answer_with_an_active_version(zserver: tuple[Ser
     assert len({v for _, _, v, _ in replies}) >= 2, "no swap was seen under load"
     assert server.app.state.batcher.inline_passes > inline_before, "no query ran inline during the swaps"
     for start, end, version, got in replies:
-        possible = {
-            v
-            for i, (a_start, _, v) in enumerate(activations)
-            if a_start <= end and not (i + 1 < len(activations) and activations[i + 1][1] < start)
-        }
-        assert version in possible, (start, end, version)
+        assert version in possible_versions(activations, start, end), (start, end, version)
         np.testing.assert_allclose(got, want[version], atol=1e-5)
