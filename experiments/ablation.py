@@ -93,13 +93,27 @@ def main() -> int:
     parser.add_argument("--tag", required=True)
     parser.add_argument("--log", type=Path, default=Path("runs/ablation.jsonl"))
     parser.add_argument("--untrained", action="store_true", help="score the random-init encoder only")
+    parser.add_argument(
+        "--score-run", type=Path, help="score the encoder in this run folder's training state"
+    )
     args, rest = parser.parse_known_args()
     rest = [a for a in rest if a != "--"]
     config = parse_config(rest)
     check_config(config)
     torch.set_num_threads(max(1, config.threads))
     row: dict[str, object] = {"tag": args.tag, "argv": rest, "seed": config.seed}
-    if args.untrained:
+    if args.score_run is not None:
+        from dataclasses import replace
+
+        from safetensors.torch import load_file
+
+        size = Dataset.open(config.data or "").manifest["image_size"]
+        encoder = build_encoder(replace(config.encoder, image_size=int(size)))
+        tensors = load_file(str(args.score_run / "state.safetensors"))
+        encoder.load_state_dict({k[14:]: v for k, v in tensors.items() if k.startswith("model.encoder.")})
+        row["steps"] = json.loads((args.score_run / "state.json").read_text())["step"]
+        row.update(spearmans(encoder.eval(), config.data or Path(), config))
+    elif args.untrained:
         torch.manual_seed(config.seed)
         size = Dataset.open(config.data or "").manifest["image_size"]
         from dataclasses import replace

@@ -118,6 +118,40 @@ def test_resume_refuses_changed_options(
     assert "lr" in capsys.readouterr().err
 
 
+def test_init_from_starts_from_another_runs_weights(reacher: Path, tmp_path: Path) -> None:
+    """A curriculum step: H = 2 from an H = 1 run's weights, with a fresh optimiser and step count."""
+    assert main(run(reacher, tmp_path / "first", "--steps", "10")) == 0
+    first = load_file(str(tmp_path / "first" / "run" / STATE_TENSORS))
+    # lr 1e-12: one Adam step moves each weight by ~1e-12, so the result shows where it started.
+    argv = ["--init-from", str(tmp_path / "first" / "run"), "--horizon", "2", "--steps", "1", "--lr", "1e-12"]
+    assert main(run(reacher, tmp_path / "second", *argv)) == 0
+    second = load_file(str(tmp_path / "second" / "run" / STATE_TENSORS))
+    assert json.loads((tmp_path / "second" / "run" / STATE_JSON).read_text())["step"] == 1
+    models = [k for k in first if k.startswith("model.")]
+    assert models and all(torch.allclose(first[k], second[k], atol=1e-9) for k in models)
+    # A fresh run from the same seed starts elsewhere: the weights came from --init-from.
+    assert main(run(reacher, tmp_path / "fresh", "--horizon", "2", "--steps", "1", "--lr", "1e-12")) == 0
+    fresh = load_file(str(tmp_path / "fresh" / "run" / STATE_TENSORS))
+    assert not all(torch.allclose(first[k], fresh[k], atol=1e-6) for k in models)
+
+
+def test_init_from_refuses_another_architecture(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(run(reacher, tmp_path / "first", "--steps", "2")) == 0
+    capsys.readouterr()
+    narrow = ["--encoder.channels", "8", "8", "8", "8", "--steps", "2"]
+    assert (
+        main(run(reacher, tmp_path / "second", "--init-from", str(tmp_path / "first" / "run"), *narrow)) == 2
+    )
+    err = capsys.readouterr().err
+    assert "--init-from" in err and "other shape" in err
+    assert (
+        main(run(reacher, tmp_path / "third", "--init-from", str(tmp_path / "nowhere"), "--steps", "2")) == 2
+    )
+    assert "--init-from" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("args", "field"),
     [

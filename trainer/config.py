@@ -41,6 +41,8 @@ class TrainConfig:
     """Seeds the train/validation split by episode (kept apart from --seed so every seed holds out the same episodes)."""
     resume: bool = False
     """Continue from the training state in the run folder."""
+    init_from: Path | None = None
+    """Start from the weights of another run folder's training state (fresh optimiser, step 0): curricula, fine-tuning."""
     device: str = "auto"
     """auto (CUDA when available, else CPU), cpu or cuda."""
     threads: int = 0

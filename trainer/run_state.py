@@ -27,7 +27,7 @@ STATE_JSON = "state.json"
 RANKS_JSON = "ranks.json"  # every rank's final weight checksums (rank 0 writes it)
 # Fields that may differ between a run and its --resume: they say how far and where, not what.
 RESUME_FREE_FIELDS = {
-    *("steps", "resume", "device", "threads", "nproc", "repo", "name", "out"),
+    *("steps", "resume", "init_from", "device", "threads", "nproc", "repo", "name", "out"),
     *("val_every", "log_every", "save_every", "floor_warn_fraction"),
 }
 
@@ -135,3 +135,33 @@ def load_state(
         torch.cuda.set_rng_state(tensors["rng.cuda"])
     rng.bit_generator.state = meta["numpy_rng"]
     return int(meta["step"])
+
+
+def load_weights(run_dir: Path, method: Method) -> int:
+    """`--init-from`: another run's weights into `method` (nothing else); returns the step they were saved at.
+
+    The architecture must match exactly; options that change no parameter shape (horizon, lr, batch
+    size, planner settings) may differ, which is what a curriculum or a fine-tuning run wants.
+    """
+    try:
+        meta = json.loads((run_dir / STATE_JSON).read_text())
+        tensors = load_file(str(run_dir / STATE_TENSORS))
+    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
+        raise UsageError(f"--init-from: no readable training state in {run_dir} ({exc})") from exc
+    weights = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+    own = method.state_dict()
+    missing, extra = sorted(set(own) - set(weights)), sorted(set(weights) - set(own))
+    shapes = sorted(k for k in set(own) & set(weights) if own[k].shape != weights[k].shape)
+    if missing or extra or shapes:
+        what = "; ".join(
+            f"{label}: {', '.join(keys[:4])}{' ...' if len(keys) > 4 else ''}"
+            for label, keys in (("missing", missing), ("unexpected", extra), ("other shape", shapes))
+            if keys
+        )
+        saved = meta.get("config", {})
+        raise UsageError(
+            f"--init-from: {run_dir} holds another architecture (method {saved.get('method')!r}, "
+            f"encoder {saved.get('encoder')}): {what}"
+        )
+    method.load_state_dict(weights)
+    return int(meta.get("step", 0))

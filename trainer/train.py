@@ -5,7 +5,9 @@
 Writes, under the run folder (default runs/<name>): `train.csv` and `val.csv` (one row per log or
 validation step), TensorBoard scalars in `tb/`, and the training state `state.safetensors` +
 `state.json` that `--resume` continues from; then exports the encoder alone as the next version of
-`<repo>/<name>`. The method's model lives in its own module; this file only loops and logs.
+`<repo>/<name>`. `--init-from RUN` starts from another run's weights instead (same architecture;
+fresh optimiser and step count; horizon, lr and the planner may differ: a curriculum step).
+The method's model lives in its own module; this file only loops and logs.
 `--nproc K` (or `torchrun --nproc_per_node=K -m trainer.train ...`) trains data-parallel on K
 processes; trainer/distributed.py says how the work is shared.
 """
@@ -40,6 +42,7 @@ from trainer.run_state import (
     UsageError,
     config_dict,
     load_state,
+    load_weights,
     save_state,
 )
 
@@ -81,6 +84,8 @@ def check_config(config: TrainConfig) -> None:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
     if config.lr <= 0:
         raise UsageError(f"--lr: must be > 0, got {config.lr}")
+    if config.init_from is not None and not (Path(config.init_from) / STATE_JSON).is_file():
+        raise UsageError(f"--init-from: {config.init_from} holds no training state ({STATE_JSON})")
     if config.device not in ("auto", "cpu", "cuda"):
         raise UsageError(f"--device: must be auto, cpu or cuda, got {config.device!r}")
     if config.device == "cuda" and not torch.cuda.is_available():
@@ -211,6 +216,9 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
     ]
     optimizer = torch.optim.Adam(method.parameters(), lr=config.lr)
     step = load_state(run_dir, method, optimizer, rng, config, rank.world_size) if config.resume else 0
+    if config.init_from is not None and not config.resume:
+        from_step = load_weights(Path(config.init_from), method)
+        log(f"initialised from {config.init_from} (its step {from_step}); optimiser and step start afresh")
     if step and not rank.is_main:
         # Only rank 0's RNGs are in the state; the others start fresh streams from the step reached.
         rng = np.random.default_rng(distributed.sampling_seed(config.seed, rank, step))
