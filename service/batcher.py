@@ -41,6 +41,7 @@ class Block(NamedTuple):
     served: ServedVersion
     images: np.ndarray  # uint8 [n, S, S, 3]
     future: Future[np.ndarray]
+    submitted: float  # time.perf_counter() at submit
 
 
 class Batcher:
@@ -81,7 +82,7 @@ class Batcher:
             future.set_exception(RuntimeError("the batcher is not running"))
             return future
         n = len(images)
-        block = Block(served, images, future)
+        block = Block(served, images, future, time.perf_counter())
         with self._queued_lock:
             # Idle: nothing waits (carried and in-pass blocks count until taken) and no pass runs.
             # The lock is only tried, never waited for, under _queued_lock.
@@ -155,6 +156,9 @@ class Batcher:
         if not live:
             return
         start = time.perf_counter()
+        wait = self.metrics.batch_wait.labels(served.name)
+        for block in live:
+            wait.observe(start - block.submitted)
         try:
             images = live[0].images if len(live) == 1 else np.concatenate([b.images for b in live])
             embeddings = served.forward(images)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+# Sub-millisecond buckets first: a single-image call, a hand-off or a batching wait lives there.
+LATENCY_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)  # fmt: skip
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 
 
@@ -37,6 +38,20 @@ class Metrics:
         self.forward_latency = Histogram(
             "dpn_forward_seconds",
             "Duration of one forward pass",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.zenoh_queue = Histogram(
+            "dpn_zenoh_queue_seconds",
+            "Time from a Zenoh query's arrival to a worker starting on it",
+            ["endpoint"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.batch_wait = Histogram(
+            "dpn_batch_wait_seconds",
+            "Time a request's images waited in the batcher before their forward pass started (0: inline)",
             ["model"],
             buckets=LATENCY_BUCKETS,
             registry=r,

@@ -111,6 +111,7 @@ class ZenohServer:
         self, key: str, name: str, handler: Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]]
     ) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
+            arrived = time.perf_counter()
             # The pool's queue would hold every payload of a flood: past the bound, refuse at once.
             with self._pending_lock:
                 full = self._pending >= self.settings.max_inflight
@@ -126,7 +127,7 @@ class ZenohServer:
                 )
                 query.drop()
                 return
-            self._pool.submit(self._answer, key, name, handler, query)
+            self._pool.submit(self._answer, key, name, handler, query, arrived)
 
         return on_query
 
@@ -136,8 +137,9 @@ class ZenohServer:
         name: str,
         handler: Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]],
         query: zenoh.Query,
+        arrived: float,
     ) -> None:
-        start = time.perf_counter()
+        self.metrics.zenoh_queue.labels(name).observe(time.perf_counter() - arrived)
         status = 200
         try:
             payload, encoding, meta = handler(query)
@@ -158,7 +160,7 @@ class ZenohServer:
             with self._pending_lock:
                 self._pending -= 1
             self.metrics.requests.labels("zenoh", name, str(status)).inc()
-            self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - start)
+            self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - arrived)
 
     @staticmethod
     def _reply_err(

@@ -69,12 +69,16 @@ def test_idle_batcher_runs_inline_with_the_batched_results_and_metrics(repo: Pat
     assert histogram(metrics, "dpn_batch_images") == (2.0, 6.0)
     assert histogram(metrics, "dpn_batch_requests") == (2.0, 2.0)
     assert histogram(metrics, "dpn_forward_seconds")[0] == 2.0
+    # Neither block waited for a batch: no delay (max_delay_ms 0), and the second ran inline.
+    count, waited = histogram(metrics, "dpn_batch_wait_seconds")
+    assert count == 2.0 and waited < 0.1
 
 
 def test_inline_caller_joins_a_waiting_batch_instead_of_running_alone(repo: Path) -> None:
     version = served(repo, 1)
     # The first burst is assumed concurrent, so the batcher holds the first block for the delay.
-    batcher = Batcher(max_batch=16, max_delay_ms=500.0, metrics=Metrics())
+    metrics = Metrics()
+    batcher = Batcher(max_batch=16, max_delay_ms=500.0, metrics=metrics)
     batcher.start()
     try:
         first, second = images(2, seed=6), images(1, seed=7)
@@ -86,6 +90,9 @@ def test_inline_caller_joins_a_waiting_batch_instead_of_running_alone(repo: Path
     finally:
         batcher.stop()
     np.testing.assert_allclose(got, direct_embeddings(repo, 1, np.concatenate([first, second])), atol=1e-5)
+    # The first block waited out the 500 ms batching delay, and the histogram saw both blocks.
+    count, waited = histogram(metrics, "dpn_batch_wait_seconds")
+    assert count == 2.0 and waited >= 0.45
 
 
 def test_inline_forward_errors_reach_the_caller(repo: Path) -> None:
@@ -127,15 +134,37 @@ def embed(session: Any, batch: np.ndarray) -> tuple[np.ndarray, int]:
     return decode_frames(reply.ok.payload.to_bytes())[0], int(meta["version"])
 
 
+def zenoh_timings(server: Server) -> dict[str, float]:
+    """Counts and sums of the histograms that split a Zenoh embed call's time on the server."""
+    registry = server.app.state.service.metrics.registry
+    labels = {
+        "dpn_zenoh_queue_seconds": {"endpoint": "embed"},
+        "dpn_request_latency_seconds": {"transport": "zenoh", "endpoint": "embed"},
+        "dpn_forward_seconds": {"model": MODEL},
+    }
+    return {
+        f"{name}_{part}": registry.get_sample_value(f"{name}_{part}", label) or 0.0
+        for name, label in labels.items()
+        for part in ("count", "sum")
+    }
+
+
 def test_sequential_zenoh_queries_run_inline(zserver: tuple[Server, Any, str]) -> None:
     server, session, _ = zserver
     batcher = server.app.state.batcher
-    before = batcher.inline_passes
+    before, timings = batcher.inline_passes, zenoh_timings(server)
     batch = images(1, seed=9)
     for _ in range(5):
         got, version = embed(session, batch)
         np.testing.assert_allclose(got, direct_embeddings(server.settings.repo, version, batch), atol=1e-5)
     assert batcher.inline_passes - before >= 3, "a lone sequential caller should mostly run inline"
+    after = zenoh_timings(server)
+    delta = {k: after[k] - timings[k] for k in after}
+    assert delta["dpn_zenoh_queue_seconds_count"] == 5 == delta["dpn_request_latency_seconds_count"]
+    # One caller at a time: each query's hand-off and forward pass lie inside its arrival-to-reply time.
+    assert delta["dpn_request_latency_seconds_sum"] >= (
+        delta["dpn_zenoh_queue_seconds_sum"] + delta["dpn_forward_seconds_sum"]
+    )
 
 
 def test_sixteen_concurrent_zenoh_clients_still_share_passes(zserver: tuple[Server, Any, str]) -> None:
