@@ -9,7 +9,11 @@ torch thread count, in one process tree (this process is the client; servers are
 - litserve-png / litserve-npy: the same version behind LitServe (JSON bodies: PNGs, or base64 npy);
 - per precision (fp32, bf16 autocast) and batch size (1, 8, 64): images/s, p50 and p99 latency,
   and the ratio of throughput to the ceiling's at the same batch size and precision;
-- batching: 16 concurrent single-image clients with dynamic batching on (max_batch 64) and off (1).
+- where the time goes (http-npy, zenoh): per call, the client's time against the server's own
+  histograms over the same calls (arrival to reply, Zenoh hand-off, batcher wait, forward pass);
+- batching: 16 concurrent single-image clients with dynamic batching on (max_batch 64) and off (1),
+  next to the in-process forward pass at batch 1 and at batch 16 (what batching could give at most
+  if a request cost nothing but its share of the pass).
 The machine is shared, so its load drifts: every server row is measured --repeats times, each time
 right after the ceiling at the same batch and precision, and reports the median of those repeats
 (its ratio: the median of the repeats' ratios). The batching rows alternate "off" and "on" servers
@@ -23,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -48,12 +51,22 @@ from serve_load import (  # a sibling module: bench/ is on sys.path when run as 
     measure,
     median_row,
     summarize,
-    zenoh_embed,
+    zenoh_calls,
+)
+from serve_report import (
+    Split,
+    Sums,
+    accumulate,
+    load_avg,
+    machine,
+    print_splits,
+    print_table,
+    scrape,
+    split_of,
 )
 
 from metric.checkpoint import load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
-from metric.wire import encode_frames
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -196,15 +209,36 @@ class Ceiling:
 
 
 def interleaved(
-    ceiling: Ceiling, path: str, precision: str, batch: int, call: Callable[[], Any], cfg: Config
+    ceiling: Ceiling,
+    path: str,
+    precision: str,
+    batch: int,
+    call: Callable[[], Any],
+    cfg: Config,
+    splits: list[Split] | None = None,
+    port: int = 0,
 ) -> Row:
-    """`repeats` x (the ceiling, then the row); ratios against the ceiling measured just before."""
+    """`repeats` x (the ceiling, then the row); ratios against the ceiling measured just before.
+
+    With `splits`, the server's /metrics are scraped around each repeat's timed calls (after its
+    warm-up), and the split of those calls' time is appended.
+    """
     rows, ceilings = [], []
+    server: Sums = {}
     for _ in range(cfg.repeats):
         ceilings.append(ceiling.measure(precision, batch))
-        row = measure(path, precision, batch, call, cfg.seconds)
+        if splits is None:
+            row = measure(path, precision, batch, call, cfg.seconds)
+        else:
+            for _ in range(3):
+                call()
+            before = scrape(port)
+            row = measure(path, precision, batch, call, cfg.seconds, warmup=0)
+            accumulate(server, before, scrape(port))
         row.ratio = row.images_per_s / ceilings[-1].images_per_s
         rows.append(row)
+    if splits is not None:
+        splits.append(split_of(path, precision, batch, server, rows, ceilings, model="bench"))
     return median_row(rows, ceilings)
 
 
@@ -227,56 +261,26 @@ def bf16_error(repo: Path, cfg: Config) -> dict[str, float]:
 
 
 def path_rows(
-    ceiling: Ceiling, port: int, session: Any, cfg: Config, precision: str, paths: list[str]
+    ceiling: Ceiling,
+    port: int,
+    session: Any,
+    cfg: Config,
+    precision: str,
+    paths: list[str],
+    splits: list[Split] | None = None,
 ) -> list[Row]:
+    """Rows of `paths` at every batch size; with `splits`, also where the time of ours goes."""
     rows = []
     for batch in cfg.batch_sizes:
         images = images_of(batch, cfg.image_size)
         for path in paths:
-            if path == "zenoh":
-                payload = encode_frames(images)
-
-                def query(payload: bytes = payload) -> np.ndarray:
-                    return zenoh_embed(session, payload)
-
-                rows.append(interleaved(ceiling, path, precision, batch, query, cfg))
-                continue
-            call, close = http_calls(port, path, images)
+            call, close = zenoh_calls(session, images) if path == "zenoh" else http_calls(port, path, images)
             try:
-                rows.append(interleaved(ceiling, path, precision, batch, call, cfg))
+                ours = splits if path in ("zenoh", "http-npy") else None
+                rows.append(interleaved(ceiling, path, precision, batch, call, cfg, ours, port))
             finally:
                 close()
     return rows
-
-
-def machine() -> dict[str, Any]:
-    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
-    cpu = next((ln.split(":", 1)[1].strip() for ln in cpuinfo if ln.startswith("model name")), "?")
-    flags = next((ln for ln in cpuinfo if ln.startswith("flags")), "")
-    return {
-        "cpu": cpu, "cores": os.cpu_count(), "amx": "amx_bf16" in flags, "torch": torch.__version__,
-        "python": platform.python_version(), "load_avg_at_start": load_avg(),
-    }  # fmt: skip
-
-
-def load_avg() -> tuple[float, float, float]:
-    one, five, fifteen = os.getloadavg()
-    return round(one, 2), round(five, 2), round(fifteen, 2)
-
-
-def print_table(title: str, rows: list[Row], ceiling_label: str = "ceil p50") -> None:
-    print(
-        f"\n{title}\n{'path':<14} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
-        f"{'ratio':>6} {'repeats':<17} {ceiling_label:>8}"
-    )
-    for r in rows:
-        ratio = f"{r.ratio:.2f}" if r.ratio is not None else ""
-        spread = "/".join(f"{x:.2f}" for x in r.ratios)
-        ceil = f"{r.ceiling_p50_ms:.2f}" if r.ceiling_p50_ms is not None else ""
-        print(
-            f"{r.path:<14} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} "
-            f"{r.p99_ms:>8.2f} {ratio:>6} {spread:<17} {ceil:>8}"
-        )
 
 
 def run(cfg: Config) -> dict[str, Any]:
@@ -290,10 +294,11 @@ def run(cfg: Config) -> dict[str, Any]:
         save_version(repo, "bench", build_encoder(config), config, method="dpn")
         ceiling = Ceiling(repo, cfg)
         served: list[Row] = []
+        splits: list[Split] = []
         for precision in cfg.precisions:
             with dpn_serve(repo, cfg, precision, max(64, max(cfg.batch_sizes))) as (port, session):
                 served += path_rows(
-                    ceiling, port, session, cfg, precision, ["http-json", "http-npy", "zenoh"]
+                    ceiling, port, session, cfg, precision, ["http-json", "http-npy", "zenoh"], splits
                 )
             if cfg.litserve:
                 with litserve(repo, cfg, precision, 1) as port:
@@ -302,7 +307,7 @@ def run(cfg: Config) -> dict[str, Any]:
             (p, b): i for i, (p, b) in enumerate((p, b) for p in cfg.precisions for b in cfg.batch_sizes)
         }
         rows = sorted(ceiling.rows() + served, key=lambda r: order[(r.precision, r.batch)])
-        batching = batching_rows(repo, cfg)
+        batching = batching_rows(repo, cfg, ceiling)
         error = bf16_error(repo, cfg)
     info["load_avg_at_end"] = load_avg()
     print(f"machine: {info}")
@@ -311,6 +316,7 @@ def run(cfg: Config) -> dict[str, Any]:
         f"and precision; median of {cfg.repeats} repeats, each repeat's ratio listed)",
         rows,
     )
+    print_splits(splits)
     print_table(
         f"dynamic batching, {cfg.clients} concurrent single-image clients (ratio = over 'off', "
         f"median of {cfg.repeats} alternating repeats)",
@@ -321,12 +327,17 @@ def run(cfg: Config) -> dict[str, Any]:
     return {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "machine": info, "rows": [asdict(r) for r in rows], "batching": [asdict(r) for r in batching],
+        "splits": [{**asdict(s), "outside_ms": s.outside_ms, "server_other_ms": s.server_other_ms} for s in splits],
         "bf16_error": error,
     }  # fmt: skip
 
 
-def batching_rows(repo: Path, cfg: Config) -> list[Row]:
-    """Per precision, the "off" and "on" servers run side by side; repeats alternate off, on."""
+def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:
+    """Per precision, the "off" and "on" servers run side by side; repeats alternate off, on.
+
+    The "forward" rows are the in-process forward pass at batch 1 ("off") and at batch `clients`
+    ("on"): what batching could give if a request cost nothing but its share of the pass.
+    """
     image = images_of(1, cfg.image_size)[0]
     rows: list[Row] = []
     for precision in cfg.precisions:
@@ -343,6 +354,20 @@ def batching_rows(repo: Path, cfg: Config) -> list[Row]:
                 }
             runs: dict[str, list[Row]] = {}
             for _ in range(cfg.repeats):
+                for label, batch in (("off", 1), ("on", cfg.clients)):
+                    forward = ceiling.measure(precision, batch)
+                    name = f"forward {label}"
+                    runs.setdefault(name, []).append(
+                        Row(
+                            name,
+                            precision,
+                            batch,
+                            forward.images_per_s,
+                            forward.p50_ms,
+                            forward.p99_ms,
+                            forward.calls,
+                        )
+                    )
                 for label, (port, session) in dpn.items():
                     for path in ("http-npy", "zenoh"):
                         if path == "zenoh":

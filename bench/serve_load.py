@@ -59,8 +59,10 @@ def summarize(path: str, precision: str, batch: int, latencies: list[float], ela
     )  # fmt: skip
 
 
-def measure(path: str, precision: str, batch: int, call: Callable[[], Any], seconds: float) -> Row:
-    for _ in range(3):
+def measure(
+    path: str, precision: str, batch: int, call: Callable[[], Any], seconds: float, warmup: int = 3
+) -> Row:
+    for _ in range(warmup):
         call()
     latencies: list[float] = []
     start = time.perf_counter()
@@ -201,6 +203,12 @@ def concurrent_zenoh(
             t.join()
         elapsed = time.perf_counter() - start
     return latencies, elapsed
+
+
+def zenoh_calls(session: Any, images: np.ndarray) -> tuple[Callable[[], Any], Callable[[], None]]:
+    """(call, close) for sequential Zenoh embed queries of `images`, like `http_calls`."""
+    payload = encode_frames(images)
+    return (lambda: zenoh_embed(session, payload)), (lambda: None)
 
 
 def zenoh_embed(session: Any, payload: bytes) -> np.ndarray:
