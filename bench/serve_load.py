@@ -212,7 +212,8 @@ def zenoh_calls(session: Any, images: np.ndarray) -> tuple[Callable[[], Any], Ca
 
 
 def zenoh_embed(session: Any, payload: bytes) -> np.ndarray:
-    (reply,) = list(session.get("bench/embed", payload=payload, timeout=30))
+    # The first reply, as clients/zenoh_client.py takes it (not waiting for the end-of-query message).
+    reply = session.get("bench/embed", payload=payload, timeout=30).recv()
     if reply.ok is None:
         raise RuntimeError(reply.err.payload.to_bytes().decode())
     return decode_frames(reply.ok.payload.to_bytes())[0]

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from clients.chunking import BatchLimit, join_embeddings, join_rewards
 from clients.http_client import RetryPolicy, as_image, as_images
@@ -74,8 +75,6 @@ class ZenohRewardClient:
         session: Any = None,
         max_batch: int | None = None,
     ) -> None:
-        import zenoh
-
         self.namespace = namespace
         self.model = model
         self.version = version
@@ -248,20 +247,22 @@ class ZenohRewardClient:
             time.sleep(wait)
 
     def _get_once(self, selector: str, kwargs: dict[str, Any]) -> tuple[bytes, bytes | None] | ClientError:
-        replies = list(self.session.get(selector, **kwargs))
-        ok = [r.ok for r in replies if r.ok is not None]
-        if ok:
-            sample = ok[0]
+        # One replica answers each query (its queryables are complete), so the first reply is the
+        # answer: taking it at once, instead of waiting for the end-of-query message that follows,
+        # saves 0.03-0.25 ms per call (docs/benchmarks.md).
+        try:
+            reply = self.session.get(selector, **kwargs).recv()
+        except zenoh.ZError:  # the query ended without any reply
+            return Unavailable(
+                f"no reward service answers on zenoh key {selector!r} (is one running and connected?)"
+            )
+        if reply.ok is not None:
+            sample = reply.ok
             return (
                 sample.payload.to_bytes(),
                 sample.attachment.to_bytes() if sample.attachment is not None else None,
             )
-        errors = [r.err for r in replies if r.err is not None]
-        if not errors:
-            return Unavailable(
-                f"no reward service answers on zenoh key {selector!r} (is one running and connected?)"
-            )
-        raw = errors[0].payload.to_bytes()
+        raw = reply.err.payload.to_bytes()
         try:
             body = json.loads(raw)
             status, detail = int(body["status"]), str(body["detail"])
