@@ -18,21 +18,13 @@ from collections.abc import Callable
 import numpy as np
 
 from sim.dataset import Dataset
-from sim.reacher import FOREARM, UPPER_ARM
+from sim.reacher import arm_points
 from trainer.metric_scores import eval_frames, sample_pair_sets, spearman_scores, true_distance_fn
 
 
 def wrapped(delta: np.ndarray) -> np.ndarray:
     """Joint-angle differences folded into [-pi, pi]: the hinges are unlimited."""
     return (delta + np.pi) % (2 * np.pi) - np.pi
-
-
-def arm_points(q: np.ndarray, per_link: int) -> np.ndarray:
-    """[N, 2 * per_link, 2] points spread evenly along the upper arm and the forearm."""
-    elbow = UPPER_ARM * np.stack([np.cos(q[:, 0]), np.sin(q[:, 0])], axis=-1)
-    tip = elbow + FOREARM * np.stack([np.cos(q[:, 0] + q[:, 1]), np.sin(q[:, 0] + q[:, 1])], axis=-1)
-    s = np.linspace(1 / per_link, 1, per_link)[None, :, None]
-    return np.concatenate([elbow[:, None] * s, elbow[:, None] + (tip - elbow)[:, None] * s], axis=1)
 
 
 def main() -> None:

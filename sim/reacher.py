@@ -53,6 +53,23 @@ NUM_TASKS = len(TASK_TARGETS)
 RANDOM_TARGET_RADII = (0.06, 0.18)
 
 
+def arm_points(qpos: npt.ArrayLike, per_link: int = 8) -> npt.NDArray[np.float64]:
+    """Points spread evenly along the upper arm and the forearm: [..., 2 * per_link, 2] in metres.
+
+    From the joint angles `qpos` [..., 2] (shoulder, elbow); point `per_link - 1` is the elbow and
+    the last one the fingertip. Their mean distance between two poses is how far the whole arm is
+    from where a goal image of it shows it (`dpn eval-metric --truth arm-pose`).
+    """
+    q = np.asarray(qpos, dtype=np.float64)
+    elbow = UPPER_ARM * np.stack([np.cos(q[..., 0]), np.sin(q[..., 0])], axis=-1)
+    reach = q[..., 0] + q[..., 1]
+    tip = elbow + FOREARM * np.stack([np.cos(reach), np.sin(reach)], axis=-1)
+    s = np.linspace(1 / per_link, 1, per_link)[:, None]
+    return np.concatenate(
+        [elbow[..., None, :] * s, elbow[..., None, :] + (tip - elbow)[..., None, :] * s], axis=-2
+    )
+
+
 def inverse_kinematics(target: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Joint angles (shoulder, elbow) that put the fingertip at `target` (elbow-positive branch).
 

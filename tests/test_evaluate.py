@@ -15,8 +15,9 @@ from metric.reward import distance
 from sim import collect
 from sim.dataset import Dataset
 from trainer import eval_plots
-from trainer.evaluate import main, select_true_pos
+from trainer.evaluate import arm_pose_truth, main, select_true_pos
 from trainer.metric_scores import (
+    EvalError,
     EvalFrames,
     MetricModel,
     eval_frames,
@@ -151,6 +152,43 @@ def test_cli_writes_table_json_and_plot(
     assert report["split"]["val_fraction"] == 0.25
     assert len(report["trajectories"]["true_distance"]) == 2
     assert (out / "metric_along_trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_arm_pose_truth_scores_against_the_whole_arm(
+    data: Path, repo: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    common = [
+        "--repo",
+        str(repo),
+        "--names",
+        "pixel:1",
+        "--data",
+        str(data),
+        "--pairs",
+        "300",
+        "--goals",
+        "2",
+    ]
+    argv = [*common, "--trajectories", "1", "--no-control"]
+    assert main([*argv, "--out", str(tmp_path / "tip")]) == 0
+    assert main([*argv, "--truth", "arm-pose", "--out", str(tmp_path / "arm")]) == 0
+    capsys.readouterr()
+    tip = json.loads((tmp_path / "tip" / "metrics.json").read_text())
+    arm = json.loads((tmp_path / "arm" / "metrics.json").read_text())
+    assert arm["true_pos"] == ["arm pose (16 points along both links)"] and tip["true_pos"] == ["fingertip"]
+    assert "true distance: arm pose" in (tmp_path / "arm" / "metric_table.md").read_text()
+    # Same model, same pairs, another truth: the scores move.
+    assert arm["rows"][0]["spearman"]["pairs"] != tip["rows"][0]["spearman"]["pairs"]
+
+
+def test_arm_pose_truth_is_for_reacher_alone() -> None:
+    episodes = {"states": np.zeros((2, 3, 4), np.float32), "true_pos": np.zeros((2, 3, 1, 2), np.float32)}
+    picked, names = arm_pose_truth(episodes, {"env": "reacher"}, "")
+    assert picked["true_pos"].shape == (2, 3, 16, 2) and len(names) == 1
+    with pytest.raises(EvalError, match="only for reacher datasets, this one is 'pusher'"):
+        arm_pose_truth(episodes, {"env": "pusher"}, "")
+    with pytest.raises(EvalError, match="leave out --true-pos"):
+        arm_pose_truth(episodes, {"env": "reacher"}, "fingertip")
 
 
 @pytest.mark.parametrize(

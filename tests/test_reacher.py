@@ -16,6 +16,7 @@ from sim.reacher import (
     TASK_TARGETS,
     UPPER_ARM,
     ReacherEnv,
+    arm_points,
     inverse_kinematics,
 )
 
@@ -34,6 +35,23 @@ def _pixel(xy: np.ndarray, size: int) -> tuple[int, int]:
     col = int((xy[0] + VIEW / 2) / VIEW * size)
     row = int((VIEW / 2 - xy[1]) / VIEW * size)
     return row, col
+
+
+def test_arm_points_lie_on_the_simulated_arm(env):
+    """`arm_points` (the arm-pose truth of `dpn eval-metric`) against MuJoCo's own kinematics."""
+    rng = np.random.default_rng(3)
+    qpos = rng.uniform(-np.pi, np.pi, size=(20, 2))
+    points = arm_points(qpos)
+    assert points.shape == (20, 16, 2)
+    elbow_body = env.model.body("forearm").id
+    for q, pts in zip(qpos, points, strict=True):
+        env.set_state(q, np.zeros(2))
+        np.testing.assert_allclose(pts[-1], env.fingertip(), atol=1e-5)
+        np.testing.assert_allclose(pts[7], env.data.xpos[elbow_body, :2], atol=1e-5)
+    # Evenly spread: every step along a link is that link's length / 8.
+    steps = np.linalg.norm(np.diff(points, axis=1), axis=-1)
+    np.testing.assert_allclose(steps[:, :7], UPPER_ARM / 8, atol=1e-9)
+    np.testing.assert_allclose(steps[:, 8:], FOREARM / 8, atol=1e-9)
 
 
 def test_registered_and_made():

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -41,6 +41,7 @@ from metric.checkpoint import (
 )
 from metric.encoder import check_images
 from sim.dataset import Dataset, DatasetError
+from sim.reacher import arm_points
 from trainer import eval_plots
 from trainer.metric_scores import (
     EvalError,
@@ -87,6 +88,9 @@ class EvalConfig:
     true_pos: str = ""
     """Comma-separated true points the true distance averages over (the dataset's `true_pos_names`, e.g.
     `target` on pusher; default: all of them)."""
+    truth: Literal["points", "arm-pose"] = "points"
+    """True distance: `points` (the dataset's true points, see --true-pos) or, on reacher, `arm-pose` (16
+    points along both links from the joint angles: where the whole arm is, which a goal image fixes)."""
 
 
 class ModelRef(NamedTuple):
@@ -174,6 +178,18 @@ def select_true_pos(
     return {**episodes, "true_pos": episodes["true_pos"][:, :, keep]}, wanted
 
 
+def arm_pose_truth(
+    episodes: dict[str, np.ndarray], manifest: dict[str, Any], true_pos: str
+) -> tuple[dict[str, np.ndarray], list[str]]:
+    """`--truth arm-pose`: the episodes with `true_pos` replaced by points along the reacher's arm."""
+    if manifest.get("env") != "reacher":
+        raise EvalError(f"--truth arm-pose: only for reacher datasets, this one is {manifest.get('env')!r}")
+    if true_pos:
+        raise EvalError("--truth arm-pose: it replaces the dataset's true points; leave out --true-pos")
+    points = arm_points(episodes["states"][..., :2]).astype(np.float32)
+    return {**episodes, "true_pos": points}, [f"arm pose ({points.shape[-2]} points along both links)"]
+
+
 def _row(label: str, method: str, model: str, latent_dim: int, steps: int) -> dict[str, Any]:
     return {
         "label": label,
@@ -199,7 +215,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     except DatasetError as exc:
         raise EvalError(f"--data: {exc}") from exc
     size = int(dataset.manifest["image_size"])
-    episodes, true_names = select_true_pos(episodes, dataset.manifest, cfg.true_pos)
+    if cfg.truth == "arm-pose":
+        episodes, true_names = arm_pose_truth(episodes, dataset.manifest, cfg.true_pos)
+    else:
+        episodes, true_names = select_true_pos(episodes, dataset.manifest, cfg.true_pos)
     for m in models:
         try:
             check_images(torch.from_numpy(episodes["images"][0, :1]), m.manifest.input.image_size)
