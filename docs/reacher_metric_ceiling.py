@@ -8,18 +8,31 @@ distance (fingertip to fingertip):
 
 A learned encoder's feature points sit on parts of the arm; these rows say what a perfect encoder of
 each kind would score, so a learned row is read against them rather than against 1.0.
+
+With `--names` (as `dpn eval-metric` takes them, from `--repo`), it also scores those models against
+four true distances on the same pairs: the fingertip, the arm's pose (16 points along both links),
+elbow + fingertip, and the joint angles.
 """
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from sim.dataset import Dataset
 from sim.reacher import arm_points
-from trainer.metric_scores import eval_frames, sample_pair_sets, spearman_scores, true_distance_fn
+from trainer.evaluate import load_models, parse_names
+from trainer.metric_scores import (
+    MetricModel,
+    eval_frames,
+    metric_distance_fn,
+    sample_pair_sets,
+    spearman_scores,
+    true_distance_fn,
+)
 
 
 def wrapped(delta: np.ndarray) -> np.ndarray:
@@ -35,6 +48,8 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=2000)
     parser.add_argument("--goals", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repo", type=Path, default=Path("models"))
+    parser.add_argument("--names", default="", help="also score these models against four true distances")
     args = parser.parse_args()
 
     dataset = Dataset.open(args.data)
@@ -74,6 +89,24 @@ def main() -> None:
     for name, fn in rows().items():
         s = spearman_scores(fn, truth, len(frames.images), sets)
         print(f"| {name} | {s['pairs']:.3f} | {s['goals']:.3f} ± {s['goals_std']:.3f} | {s['local']:.3f} |")
+    if not args.names:
+        return
+    truths = {"fingertip": truth, **{k: rows()[k] for k in TRUTHS}}
+    print("\n| model | " + " | ".join(f"{TRUTHS.get(k, k)}: pairs / goals / local" for k in truths) + " |")
+    print("|---|" + "---|" * len(truths))
+    for loaded in load_models(args.repo, parse_names(args.names)):
+        metric = metric_distance_fn(MetricModel.from_loaded(loaded), frames.images)
+        cells = [spearman_scores(metric, fn, len(frames.images), sets) for fn in truths.values()]
+        scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
+        print(f"| {loaded.manifest.name}:{loaded.manifest.version} | " + " | ".join(scores) + " |")
+
+
+# The true distances learned models are also scored against (row name in the table above: short name).
+TRUTHS = {
+    "16 points spread evenly along the arm": "arm pose",
+    "elbow + fingertip positions (equal weight)": "elbow + fingertip",
+    "joint angles, L2 (wrapped)": "joint angles",
+}
 
 
 if __name__ == "__main__":
