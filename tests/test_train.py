@@ -171,6 +171,24 @@ def test_bad_input_is_one_line_and_exit_2(
     assert not (tmp_path / "m").exists()
 
 
+def test_resume_of_a_run_saved_before_an_option_existed(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A state.json without a later option (here split_seed) resumes if the option is at its default."""
+    assert main(run(reacher, tmp_path, "--steps", "2")) == 0
+    state = tmp_path / "run" / STATE_JSON
+    meta = json.loads(state.read_text())
+    del meta["config"]["split_seed"]
+    state.write_text(json.dumps(meta))
+    assert main(run(reacher, tmp_path, "--steps", "4", "--resume")) == 0
+    assert json.loads(state.read_text())["step"] == 4
+    capsys.readouterr()
+    meta["step"] = 4
+    state.write_text(json.dumps(meta))  # split_seed missing again
+    assert main(run(reacher, tmp_path, "--steps", "6", "--resume", "--split-seed", "3")) == 2
+    assert "split_seed" in capsys.readouterr().err
+
+
 def test_resume_without_state_is_a_usage_error(
     reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

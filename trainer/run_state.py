@@ -114,7 +114,11 @@ def load_state(
     except (OSError, json.JSONDecodeError, SafetensorError) as exc:
         raise UsageError(f"--resume: no readable training state in {run_dir} ({exc})") from exc
     saved, current = meta["config"], config_dict(config)
-    differs = sorted(k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k) != current[k])
+    # An option added after the run was saved did not exist then: the run had its default.
+    defaults = config_dict(TrainConfig())
+    differs = sorted(
+        k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k, defaults.get(k)) != current[k]
+    )
     if differs:
         raise UsageError(f"--resume: options differ from the saved run in {differs}; pass the same ones")
     if int(meta.get("world_size", 1)) != world_size:
