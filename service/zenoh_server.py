@@ -4,7 +4,9 @@ and a liveliness token.
 Payloads follow docs/wire.md (DPN tensor frames, JSON attachments). Zenoh calls the queryable
 callbacks on its own threads, which must not block; each query is handed to a small pool whose
 threads wait on the shared batcher, so concurrent Zenoh and HTTP requests share forward passes.
-When the batcher is idle a worker runs the pass itself (`inline_forward`, saving two hand-offs).
+When the batcher is idle and no other query is in progress, a worker runs the pass itself
+(`inline_forward`, saving two hand-offs); with other queries in flight it leaves the pass to the
+batcher, whose batches they join.
 Every failure is answered with `reply_err` carrying {"status", "detail"} JSON.
 """
 
@@ -162,6 +164,15 @@ class ZenohServer:
             self.metrics.requests.labels("zenoh", name, str(status)).inc()
             self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - arrived)
 
+    def _inline(self) -> bool:
+        """Run this query's pass in its worker: only for a lone query (this one is the only one pending).
+
+        With others in flight, an inline pass of one image runs while they queue, and the passes
+        alternate one image, then the rest: 16 concurrent clients got batches of 5 on average instead
+        of 7.5 without inline passes (docs/benchmarks.md).
+        """
+        return self.settings.inline_forward and self._pending <= 1
+
     @staticmethod
     def _reply_err(
         query: zenoh.Query, status: int, detail: str, fields: dict[str, Any] | None = None
@@ -194,7 +205,7 @@ class ZenohServer:
             raise ServiceError(400, f"embed takes one frame (uint8 [N, H, W, 3]), got {len(frames)}")
         model, version = _pin(meta)
         job = self.inference.start_embed(
-            frames[0], self.registry.resolve(model, version), inline=self.settings.inline_forward
+            frames[0], self.registry.resolve(model, version), inline=self._inline()
         )
         embeddings = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
         served = job.served
@@ -213,7 +224,7 @@ class ZenohServer:
         goal_image = frames[1] if len(frames) == 2 else None
         served = self.registry.resolve(model, version)
         job = self.inference.start_reward(
-            frames[0], served, goal_id=goal_id, goal_image=goal_image, inline=self.settings.inline_forward
+            frames[0], served, goal_id=goal_id, goal_image=goal_image, inline=self._inline()
         )
         rewards, distances = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
         return (

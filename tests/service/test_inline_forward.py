@@ -167,6 +167,25 @@ def test_sequential_zenoh_queries_run_inline(zserver: tuple[Server, Any, str]) -
     )
 
 
+def test_only_a_lone_zenoh_query_runs_inline(zserver: tuple[Server, Any, str]) -> None:
+    """With other queries in flight a worker leaves the pass to the batcher, whose batch they join."""
+    from service.zenoh_server import ZenohServer
+
+    server, _, _ = zserver
+    service = server.app.state.service
+    for inline_forward in (True, False):
+        settings = server.settings.model_copy(update={"inline_forward": inline_forward})
+        zenoh_server = ZenohServer(settings, service.registry, service.inference, service.metrics)
+        try:
+            got = []
+            for pending in (1, 2, 16):
+                zenoh_server._pending = pending
+                got.append(zenoh_server._inline())
+        finally:
+            zenoh_server.stop()
+        assert got == ([True, False, False] if inline_forward else [False, False, False])
+
+
 def test_sixteen_concurrent_zenoh_clients_still_share_passes(zserver: tuple[Server, Any, str]) -> None:
     server, session, _ = zserver
     batcher = server.app.state.batcher
