@@ -164,6 +164,25 @@ def zenoh_peer(connect: str) -> Any:
     return zenoh.open(zenoh_config("peer", connect=[connect], multicast_scouting=False))
 
 
+@contextmanager
+def zenoh_service(repo: Path, namespace: str, **overrides: Any) -> Iterator[tuple[Server, Any, str]]:
+    """The service with Zenoh on a free loopback port, and a peer session that has seen its token.
+
+    Yields (server, session, endpoint); `overrides` go to `settings_for`.
+    """
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = settings_for(repo, zenoh=True, zenoh_listen=[endpoint], namespace=namespace, **overrides)
+    with running(settings) as server:
+        session = zenoh_peer(endpoint)
+        try:
+            wait_until(
+                lambda: list(session.liveliness().get(f"{namespace}/service/*", timeout=2)), "the token"
+            )
+            yield server, session, endpoint
+        finally:
+            session.close()
+
+
 def json_err(payload: bytes) -> dict[str, Any]:
     value: dict[str, Any] = json.loads(payload)
     return value

@@ -17,14 +17,11 @@ from service_helpers import (
     Server,
     cycle_versions,
     direct_embeddings,
-    free_port,
     images,
     make_repo,
     possible_versions,
-    running,
-    settings_for,
-    wait_until,
     zenoh_peer,
+    zenoh_service,
 )
 
 from metric.checkpoint import load_version, version_path
@@ -112,17 +109,8 @@ def test_inline_forward_errors_reach_the_caller(repo: Path) -> None:
 @pytest.fixture(scope="module")
 def zserver(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, Any, str]]:
     repo = make_repo(tmp_path_factory.mktemp("inline"), versions=3)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    settings = settings_for(repo, zenoh=True, zenoh_listen=[endpoint], namespace=NS, zenoh_workers=16)
-    with running(settings) as server:
-        session = zenoh_peer(endpoint)
-        try:
-            wait_until(
-                lambda: list(session.liveliness().get(f"{NS}/service/*", timeout=2)), "the liveliness token"
-            )
-            yield server, session, endpoint
-        finally:
-            session.close()
+    with zenoh_service(repo, NS, zenoh_workers=16) as handle:
+        yield handle
 
 
 def embed(session: Any, batch: np.ndarray) -> tuple[np.ndarray, int]:

@@ -14,13 +14,9 @@ from service_helpers import (
     MODEL,
     Server,
     direct_embeddings,
-    free_port,
     images,
     make_repo,
-    running,
-    settings_for,
-    wait_until,
-    zenoh_peer,
+    zenoh_service,
 )
 
 from metric.reward import distance, reward_from_distance
@@ -32,17 +28,8 @@ NS = "test/dpn"
 @pytest.fixture(scope="module")
 def zserver(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, Any]]:
     repo = make_repo(tmp_path_factory.mktemp("zenoh"))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    settings = settings_for(repo, zenoh=True, zenoh_listen=[endpoint], namespace=NS, max_delay_ms=50.0)
-    with running(settings) as server:
-        session = zenoh_peer(endpoint)
-        try:
-            wait_until(
-                lambda: list(session.liveliness().get(f"{NS}/service/*", timeout=2)), "the liveliness token"
-            )
-            yield server, session
-        finally:
-            session.close()
+    with zenoh_service(repo, NS, max_delay_ms=50.0) as (server, session, _):
+        yield server, session
 
 
 def query(session: Any, key: str, payload: bytes | None = None, meta: dict[str, Any] | None = None) -> Any:

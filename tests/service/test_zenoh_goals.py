@@ -14,14 +14,10 @@ from service_helpers import (
     TOKEN,
     Server,
     direct_embeddings,
-    free_port,
     images,
     make_repo,
     pngs,
-    running,
-    settings_for,
-    wait_until,
-    zenoh_peer,
+    zenoh_service,
 )
 
 from metric.reward import distance, reward_from_distance
@@ -41,16 +37,9 @@ NS = "test/goals"
 @pytest.fixture(scope="module")
 def gserver(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, Any]]:
     repo = make_repo(tmp_path_factory.mktemp("zgoals"))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     # admin_goal_writes: writes need the token over both transports.
-    settings = settings_for(repo, zenoh=True, zenoh_listen=[endpoint], namespace=NS, admin_goal_writes=True)
-    with running(settings) as server:
-        session = zenoh_peer(endpoint)
-        try:
-            wait_until(lambda: list(session.liveliness().get(f"{NS}/service/*", timeout=2)), "the token")
-            yield server, session
-        finally:
-            session.close()
+    with zenoh_service(repo, NS, admin_goal_writes=True) as (server, session, _):
+        yield server, session
 
 
 def query(session: Any, op: str, payload: bytes | None = None, meta: dict[str, Any] | None = None) -> Any:
