@@ -48,6 +48,7 @@ from serve_load import (  # a sibling module: bench/ is on sys.path when run as 
     concurrent_zenoh,
     free_port,
     http_calls,
+    images_of,
     measure,
     median_row,
     summarize,
@@ -172,10 +173,6 @@ def litserve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterato
 
 
 # ---------------------------------------------------------------- the benchmark
-
-
-def images_of(n: int, size: int, seed: int = 0) -> np.ndarray:
-    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
 class Ceiling:

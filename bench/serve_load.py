@@ -51,6 +51,11 @@ def median_row(rows: list[Row], ceilings: list[Row] | None = None) -> Row:
     return med
 
 
+def images_of(n: int, size: int, seed: int = 0) -> np.ndarray:
+    """`n` random uint8 RGB images of `size` x `size`: the request payloads."""
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
 def summarize(path: str, precision: str, batch: int, latencies: list[float], elapsed: float) -> Row:
     ms = np.array(latencies) * 1e3
     return Row(
