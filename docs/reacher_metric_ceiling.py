@@ -40,6 +40,14 @@ def wrapped(delta: np.ndarray) -> np.ndarray:
     return (delta + np.pi) % (2 * np.pi) - np.pi
 
 
+# The true distances learned models are also scored against (row name in the table above: short name).
+TRUTHS = {
+    "16 points spread evenly along the arm": "arm pose",
+    "elbow + fingertip positions (equal weight)": "elbow + fingertip",
+    "joint angles, L2 (wrapped)": "joint angles",
+}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/reacher48")
@@ -86,12 +94,13 @@ def main() -> None:
     )
     print("| distance from the true state | pairs | goals (± over goals) | local |")
     print("|---|---:|---:|---:|")
-    for name, fn in rows().items():
+    table = rows()
+    for name, fn in table.items():
         s = spearman_scores(fn, truth, len(frames.images), sets)
         print(f"| {name} | {s['pairs']:.3f} | {s['goals']:.3f} ± {s['goals_std']:.3f} | {s['local']:.3f} |")
     if not args.names:
         return
-    truths = {"fingertip": truth, **{k: rows()[k] for k in TRUTHS}}
+    truths = {"fingertip": truth, **{k: table[k] for k in TRUTHS}}
     print("\n| model | " + " | ".join(f"{TRUTHS.get(k, k)}: pairs / goals / local" for k in truths) + " |")
     print("|---|" + "---|" * len(truths))
     for loaded in load_models(args.repo, parse_names(args.names)):
@@ -99,14 +108,6 @@ def main() -> None:
         cells = [spearman_scores(metric, fn, len(frames.images), sets) for fn in truths.values()]
         scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
         print(f"| {loaded.manifest.name}:{loaded.manifest.version} | " + " | ".join(scores) + " |")
-
-
-# The true distances learned models are also scored against (row name in the table above: short name).
-TRUTHS = {
-    "16 points spread evenly along the arm": "arm pose",
-    "elbow + fingertip positions (equal weight)": "elbow + fingertip",
-    "joint angles, L2 (wrapped)": "joint angles",
-}
 
 
 if __name__ == "__main__":

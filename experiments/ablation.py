@@ -10,6 +10,7 @@ pairs, (b) distances to 5 goal frames, (c) local pairs 1-3 steps apart in one ep
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load_file
 from scipy.stats import spearmanr
 
 from metric.checkpoint import load_version, version_path
@@ -102,24 +104,16 @@ def main() -> int:
     check_config(config)
     torch.set_num_threads(max(1, config.threads))
     row: dict[str, object] = {"tag": args.tag, "argv": rest, "seed": config.seed}
-    if args.score_run is not None:
-        from dataclasses import replace
-
-        from safetensors.torch import load_file
-
-        size = Dataset.open(config.data or "").manifest["image_size"]
-        encoder = build_encoder(replace(config.encoder, image_size=int(size)))
-        tensors = load_file(str(args.score_run / "state.safetensors"))
-        encoder.load_state_dict({k[14:]: v for k, v in tensors.items() if k.startswith("model.encoder.")})
-        row["steps"] = json.loads((args.score_run / "state.json").read_text())["step"]
-        row.update(spearmans(encoder.eval(), config.data or Path(), config))
-    elif args.untrained:
+    if args.score_run is not None or args.untrained:
+        # The preset's architecture at the dataset's frame size: random init, or a run's trained weights.
         torch.manual_seed(config.seed)
-        size = Dataset.open(config.data or "").manifest["image_size"]
-        from dataclasses import replace
-
-        encoder = build_encoder(replace(config.encoder, image_size=int(size))).eval()
-        row.update(spearmans(encoder, config.data or Path(), config))
+        size = int(Dataset.open(config.data or "").manifest["image_size"])
+        encoder = build_encoder(dataclasses.replace(config.encoder, image_size=size))
+        if args.score_run is not None:
+            tensors = load_file(str(args.score_run / "state.safetensors"))
+            encoder.load_state_dict({k[14:]: v for k, v in tensors.items() if k.startswith("model.encoder.")})
+            row["steps"] = json.loads((args.score_run / "state.json").read_text())["step"]
+        row.update(spearmans(encoder.eval(), config.data or Path(), config))
     else:
         started = time.monotonic()
         manifest = train(config, log=lambda *_: None)

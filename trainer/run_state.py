@@ -100,6 +100,14 @@ def save_state(
     os.replace(run_dir / f"{STATE_JSON}.tmp", run_dir / STATE_JSON)
 
 
+def _read_state(run_dir: Path, flag: str) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """A run folder's state.json and state.safetensors; unreadable is a usage error of `flag`."""
+    try:
+        return json.loads((run_dir / STATE_JSON).read_text()), load_file(str(run_dir / STATE_TENSORS))
+    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
+        raise UsageError(f"{flag}: no readable training state in {run_dir} ({exc})") from exc
+
+
 def load_state(
     run_dir: Path,
     method: Method,
@@ -108,11 +116,7 @@ def load_state(
     config: TrainConfig,
     world_size: int = 1,
 ) -> int:
-    try:
-        meta = json.loads((run_dir / STATE_JSON).read_text())
-        tensors = load_file(str(run_dir / STATE_TENSORS))
-    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
-        raise UsageError(f"--resume: no readable training state in {run_dir} ({exc})") from exc
+    meta, tensors = _read_state(run_dir, "--resume")
     saved, current = meta["config"], config_dict(config)
     # An option added after the run was saved did not exist then: the run had its default.
     defaults = config_dict(TrainConfig())
@@ -147,11 +151,7 @@ def load_weights(run_dir: Path, method: Method) -> int:
     The architecture must match exactly; options that change no parameter shape (horizon, lr, batch
     size, planner settings) may differ, which is what a curriculum or a fine-tuning run wants.
     """
-    try:
-        meta = json.loads((run_dir / STATE_JSON).read_text())
-        tensors = load_file(str(run_dir / STATE_TENSORS))
-    except (OSError, json.JSONDecodeError, SafetensorError) as exc:
-        raise UsageError(f"--init-from: no readable training state in {run_dir} ({exc})") from exc
+    meta, tensors = _read_state(run_dir, "--init-from")
     weights = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     own = method.state_dict()
     missing, extra = sorted(set(own) - set(weights)), sorted(set(weights) - set(own))
