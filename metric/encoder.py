@@ -43,8 +43,14 @@ class EncoderConfig:
     """Optional linear layer on the feature points (0: none; the VAE uses it for its mean)."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("conv_softargmax", "pixel"):
-            raise ValueError(f"unknown encoder kind {self.kind!r}")
+        # Manifests are JSON: a value outside a Literal would otherwise build a different network.
+        for field, value, allowed in (
+            ("kind", self.kind, ("conv_softargmax", "pixel")),
+            ("norm", self.norm, ("none", "layer")),
+            ("activation", self.activation, ("relu", "silu")),
+        ):
+            if value not in allowed:
+                raise ValueError(f"unknown encoder {field} {value!r} (one of: {', '.join(allowed)})")
         if not 8 <= self.image_size <= 512:
             raise ValueError(f"image_size must be in [8, 512], got {self.image_size}")
         if self.kind == "conv_softargmax":

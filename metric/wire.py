@@ -92,7 +92,8 @@ def decode_npy(data: bytes) -> np.ndarray:
         text = data[start : start + header_len].decode("utf-8" if major == 3 else "latin1")
         # literal_eval builds only literals (dict, str, bool, tuple, int): nothing can execute.
         header = ast.literal_eval(text)
-    except (UnicodeDecodeError, ValueError, SyntaxError, MemoryError, RecursionError) as exc:
+    # TypeError: a literal that cannot be built, e.g. a dict with a list as a key ({[]: 1}).
+    except (UnicodeDecodeError, ValueError, TypeError, SyntaxError, MemoryError, RecursionError) as exc:
         raise WireError(f"npy header is not a Python literal dict ({exc})") from exc
     if not isinstance(header, dict) or set(header) != {"descr", "fortran_order", "shape"}:
         raise WireError("npy header must be a dict with exactly the keys descr, fortran_order and shape")
@@ -152,8 +153,11 @@ def decode_png(text: str, what: str = "image") -> np.ndarray:
                 raise WireError(
                     f"{what} is {img.size[0]}x{img.size[1]}; at most {MAX_PNG_SIDE} pixels a side"
                 )
-            if img.mode != "RGB":
-                raise WireError(f"{what} must be an 8-bit RGB PNG, got mode {img.mode!r}")
+            # Pillow opens 16-bit RGB as mode "RGB" too (keeping the high bytes), so the IHDR's bit
+            # depth and colour type (bytes 24-25 of a PNG) decide: 8 and 2 (truecolour).
+            if img.mode != "RGB" or raw[24:26] != b"\x08\x02":
+                depth = raw[24] if len(raw) > 24 else "?"
+                raise WireError(f"{what} must be an 8-bit RGB PNG, got mode {img.mode!r} at bit depth {depth}")
             img.load()
             array = np.asarray(img, dtype=np.uint8)
     except WireError:
@@ -240,7 +244,8 @@ def decode_attachment(data: bytes | None) -> dict[str, Any]:
         return {}
     try:
         value = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    # ValueError covers JSONDecodeError and integers over Python's 4300-digit limit.
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise WireError(f"attachment is not UTF-8 JSON ({exc})") from exc
     if not isinstance(value, dict):
         raise WireError("attachment must be a JSON object")

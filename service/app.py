@@ -8,11 +8,12 @@ from contextlib import asynccontextmanager
 
 import torch
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from metric.wire import WireError
 from service.api import embed, goals, health, models, reward
-from service.api.deps import Service
+from service.api.deps import Service, error_message
 from service.batcher import Batcher
 from service.errors import ServiceError
 from service.goals import GoalStore
@@ -79,6 +80,11 @@ def create_app(settings: Settings) -> FastAPI:
         if exc.status == 503:
             headers = {"Retry-After": "1"}
         return JSONResponse(exc.body(), status_code=exc.status, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's default is a list of error objects; every error here is {"detail": "<message>"}.
+        return JSONResponse({"detail": error_message(exc.errors()[0], located=True)}, status_code=422)
 
     @app.exception_handler(WireError)
     async def wire_error(request: Request, exc: WireError) -> JSONResponse:

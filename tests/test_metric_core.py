@@ -69,6 +69,11 @@ def test_config_round_trip_and_validation() -> None:
         EncoderConfig(channels=(8, 8), strides=(2,))
     with pytest.raises(ValueError, match="unknown encoder kind"):
         EncoderConfig(kind="resnet")  # type: ignore[arg-type]
+    # A manifest naming an activation or norm we do not build must not load as ReLU / no norm.
+    with pytest.raises(ValueError, match="unknown encoder activation 'gelu'"):
+        EncoderConfig.from_dict({**cfg.to_dict(), "activation": "gelu"})
+    with pytest.raises(ValueError, match="unknown encoder norm 'batch'"):
+        EncoderConfig.from_dict({**cfg.to_dict(), "norm": "batch"})
 
 
 def test_check_images_names_the_problem() -> None:

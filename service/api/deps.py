@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
@@ -76,13 +77,22 @@ def body_kind(request: Request) -> str:
     )
 
 
+def error_message(error: Mapping[str, Any], located: bool = False) -> str:
+    """One pydantic error as "field 'images.0': <msg>"; `located`: its loc starts with where FastAPI
+    found it (body, query, path, header), as in a RequestValidationError."""
+    loc, kind = list(error["loc"]), "field"
+    if located and loc:
+        place = str(loc.pop(0))
+        kind = "field" if place == "body" else f"{place} parameter"
+    where = ".".join(str(p) for p in loc) or "body"
+    return f"{kind} {where!r}: {error['msg']}"
+
+
 def parse_json(raw: bytes, schema: type[M]) -> M:
     try:
         return schema.model_validate_json(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "body"
-        raise ServiceError(422, f"field {where!r}: {first['msg']}") from exc
+        raise ServiceError(422, error_message(exc.errors()[0])) from exc
 
 
 def parse_npy(raw: bytes, what: str = "body") -> np.ndarray:

@@ -72,6 +72,13 @@ def wrong_architecture(repo: Path, tmp: Path) -> int:
     return write_version(repo, weights, manifest)
 
 
+def unknown_activation(repo: Path, tmp: Path) -> int:
+    # Good weights (activations have none) under a manifest asking for a network we do not build.
+    weights, manifest = good_parts(repo, tmp)
+    manifest["architecture"] = {**manifest["architecture"], "activation": "gelu"}  # type: ignore[dict-item]
+    return write_version(repo, weights, manifest)
+
+
 def pickled(repo: Path, tmp: Path) -> int:
     Bomb.marker = str(tmp / "pickle-was-loaded")
     weights = pickle.dumps({"state_dict": Bomb()})
@@ -109,7 +116,7 @@ def test_bad_versions_dropped_while_serving_are_refused(tmp_path: Path) -> None:
             t.start()
         try:
             with server.client() as client:
-                for make in (truncated, tampered, wrong_architecture, pickled):
+                for make in (truncated, tampered, wrong_architecture, unknown_activation, pickled):
                     bad = make(repo, tmp_path)
 
                     def refusal(bad: int = bad) -> str | None:

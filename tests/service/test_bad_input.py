@@ -5,12 +5,14 @@ from __future__ import annotations
 import base64
 import io
 import pickle
+import struct
+import zlib
 
 import httpx
 import numpy as np
 import pytest
 from PIL import Image
-from service_helpers import SIZE, images, pngs
+from service_helpers import MODEL, SIZE, Server, images, pngs
 
 from metric.wire import NPY_MEDIA_TYPE, encode_npy, encode_png
 
@@ -21,6 +23,22 @@ def png_of(mode: str, size: int = SIZE) -> str:
     buffer = io.BytesIO()
     Image.new(mode, (size, size)).save(buffer, format="PNG")
     return base64.b64encode(buffer.getvalue()).decode()
+
+
+def png16_rgb(size: int = SIZE) -> str:
+    """A 16-bit truecolour PNG, written by hand: Pillow reads it as mode "RGB" but cannot write it."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    rows = b"".join(b"\0" + b"\xab\xcd" * 3 * size for _ in range(size))  # filter 0 + RGB16 pixels
+    ihdr = struct.pack(">IIBBBBB", size, size, 16, 2, 0, 0, 0)
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    return base64.b64encode(png).decode()
+
+
+def npy_with_header(header: bytes) -> bytes:
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header
 
 
 def npy_bytes(array: np.ndarray, allow_pickle: bool = False) -> bytes:
@@ -40,6 +58,7 @@ JSON_CASES = {
     ),
     "grey png": ({"images": [png_of("L")]}, 400, "8-bit RGB PNG, got mode 'L'"),
     "rgba png": ({"images": [png_of("RGBA")]}, 400, "got mode 'RGBA'"),
+    "16-bit rgb png": ({"images": [png16_rgb()]}, 400, "8-bit RGB PNG, got mode 'RGB' at bit depth 16"),
     "no images": ({"images": []}, 422, "'images'"),
     "missing images": ({}, 422, "field 'images'"),
     "images not strings": ({"images": [1, 2]}, 422, "images.0"),
@@ -90,6 +109,7 @@ NPY_CASES = {
         400,
         "'|O' is not accepted",
     ),
+    "header with a list as a key": (npy_with_header(b"{[]: 1}"), 400, "not a Python literal dict"),
     "raw pickle": (pickle.dumps(np.zeros(3)), 400, "must start with the bytes"),
     "fortran order": (npy_bytes(np.asfortranarray(images(2))), 400, "fortran_order must be False"),
     "big endian": (npy_bytes(np.zeros((1, 2), ">f4")), 400, "'>f4' is not accepted"),
@@ -182,3 +202,24 @@ def test_still_serving_after_all_that(client: httpx.Client) -> None:
     assert r.status_code == 200
     assert client.get("/readyz").status_code == 200
     assert 'status="500"' not in client.get("/metrics").text
+
+
+PARAMETER_CASES = {
+    "version not an int": ("/v1/embed?version=abc", {}, "query parameter 'version'"),
+    "version below 1": ("/v1/embed?version=0", {}, "query parameter 'version'"),
+    "goal_in_batch not a bool": ("/v1/reward?goal_in_batch=maybe", {}, "query parameter 'goal_in_batch'"),
+    "activate version not an int": (f"/v1/models/{MODEL}/activate", {"version": "x"}, "field 'version'"),
+}
+
+
+@pytest.mark.parametrize("case", list(PARAMETER_CASES))
+def test_bad_parameters_get_one_message_naming_them(server: Server, case: str) -> None:
+    """Query parameters and the activate body fail in FastAPI's own validation: same error shape."""
+    path, body, message = PARAMETER_CASES[case]
+    with server.client() as client:
+        if body:
+            r = client.post(path, json=body, headers=server.admin())
+        else:
+            r = client.post(path, content=encode_npy(images(1)), headers=NPY)
+    assert r.status_code == 422, r.text
+    assert isinstance(r.json()["detail"], str) and message in r.json()["detail"], r.json()
