@@ -30,6 +30,7 @@ from metric.reward import HUBER_DELTA, Reduction
 FORMAT_VERSION = 1
 WEIGHTS = "encoder.safetensors"
 MANIFEST = "manifest.json"
+LAST_SAVED = ".last-saved"  # in a model folder: the highest version number save_version gave out
 
 
 class CheckpointError(Exception):
@@ -125,7 +126,7 @@ def save_version(
         state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
         save_file(state, str(staging / WEIGHTS))
         while True:
-            version = (list_versions(repo, name) or [0])[-1] + 1
+            version = max((list_versions(repo, name) or [0])[-1], _last_saved(folder)) + 1
             manifest = Manifest(
                 name=name,
                 version=version,
@@ -141,12 +142,29 @@ def save_version(
             try:
                 # rename() refuses an existing target: two writers racing for one number both survive.
                 os.rename(staging, version_path(repo, name, version))
+                _record_saved(folder, version)
                 return manifest
             except OSError:
                 if not version_path(repo, name, version).exists():
                     raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _last_saved(folder: Path) -> int:
+    """The highest number save_version handed out here: numbers are never reused, so a version
+    removed after a rollback can't come back under its number with other weights."""
+    try:
+        return int((folder / LAST_SAVED).read_text())
+    except (OSError, ValueError):
+        return 0
+
+
+def _record_saved(folder: Path, version: int) -> None:
+    if version > _last_saved(folder):
+        tmp = folder / f"{LAST_SAVED}.{uuid.uuid4().hex}"
+        tmp.write_text(f"{version}\n")
+        os.replace(tmp, folder / LAST_SAVED)
 
 
 def read_manifest(path: Path) -> Manifest:

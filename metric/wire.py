@@ -157,7 +157,9 @@ def decode_png(text: str, what: str = "image") -> np.ndarray:
             # depth and colour type (bytes 24-25 of a PNG) decide: 8 and 2 (truecolour).
             if img.mode != "RGB" or raw[24:26] != b"\x08\x02":
                 depth = raw[24] if len(raw) > 24 else "?"
-                raise WireError(f"{what} must be an 8-bit RGB PNG, got mode {img.mode!r} at bit depth {depth}")
+                raise WireError(
+                    f"{what} must be an 8-bit RGB PNG, got mode {img.mode!r} at bit depth {depth}"
+                )
             img.load()
             array = np.asarray(img, dtype=np.uint8)
     except WireError:

@@ -3,9 +3,13 @@
 The same file records each model's active version (and the highest version seen), so a restart
 serves what ops last activated (a rollback included) rather than whatever is newest on disk.
 
-The process that serves them owns the file; all goals are also held in memory (they are small, and
-every reward request looks one up). Each write gets a new revision, so an embedding cached for an
-older image of the same id is never used (embeddings are cached per model version, in registry.py).
+All goals are also held in memory (they are small, and every reward request looks one up).
+Replicas may share the file (one host or volume; SQLite over NFS is not safe): before each lookup
+`PRAGMA data_version` says whether another connection committed since, and if so the table is
+read again, so a goal put, replaced or deleted on one replica is what the others serve next. Each
+write gets a new revision, allocated inside the write transaction so that it is unique across
+replicas, and an embedding cached for an older image of the same id is never used (embeddings are
+cached per model version, in served.py).
 """
 
 from __future__ import annotations
@@ -34,6 +38,12 @@ CREATE TABLE IF NOT EXISTS goals (
 """
 
 
+REVISION_SCHEMA = """
+CREATE TABLE IF NOT EXISTS goal_revision (
+    id   INTEGER PRIMARY KEY CHECK (id = 0),
+    last INTEGER NOT NULL          -- the last revision handed out (they are never reused)
+)
+"""
 ACTIVE_SCHEMA = """
 CREATE TABLE IF NOT EXISTS active_versions (
     name     TEXT PRIMARY KEY,
@@ -66,32 +76,26 @@ class GoalStore:
         self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(SCHEMA)
+        self._db.execute(REVISION_SCHEMA)
         self._db.execute(ACTIVE_SCHEMA)
         self._goals: dict[str, Goal] = {}
-        for row in self._db.execute("SELECT goal_id, height, width, pixels, revision, updated_at FROM goals"):
-            goal = self._row_to_goal(row)
-            self._goals[goal.goal_id] = goal
-        self._revision = max((g.revision for g in self._goals.values()), default=0)
+        self._data_version = -1  # never a real one: the first _sync reads the table
+        with self._lock:
+            self._sync()
+
+    def _sync(self) -> None:
+        """Read the table again if another connection (a replica) committed since the last look."""
+        (data_version,) = self._db.execute("PRAGMA data_version").fetchone()
+        if data_version == self._data_version:
+            return
+        self._data_version = data_version
+        rows = self._db.execute("SELECT goal_id, height, width, pixels, revision, updated_at FROM goals")
+        self._goals = {goal.goal_id: goal for goal in map(self._row_to_goal, rows)}
 
     def get(self, goal_id: str) -> Goal | None:
-        goal = self._goals.get(goal_id)
-        if goal is None:
-            # Replicas share the SQLite file: a goal another replica registered is read on first use.
-            goal = self._read(goal_id)
-        return goal
-
-    def _read(self, goal_id: str) -> Goal | None:
         with self._lock:
-            row = self._db.execute(
-                "SELECT goal_id, height, width, pixels, revision, updated_at FROM goals WHERE goal_id = ?",
-                (goal_id,),
-            ).fetchone()
-            if row is None:
-                return None
-            goal = self._row_to_goal(row)
-            self._goals[goal_id] = goal
-            self._revision = max(self._revision, goal.revision)
-        return goal
+            self._sync()
+            return self._goals.get(goal_id)
 
     @staticmethod
     def _row_to_goal(row: tuple[str, int, int, bytes, int, str]) -> Goal:
@@ -100,10 +104,12 @@ class GoalStore:
         return Goal(goal_id, image, revision, updated_at)
 
     def all(self) -> list[Goal]:
-        return sorted(self._goals.values(), key=lambda g: g.goal_id)
+        with self._lock:
+            self._sync()
+            return sorted(self._goals.values(), key=lambda g: g.goal_id)
 
     def __len__(self) -> int:
-        return len(self._goals)
+        return len(self.all())
 
     def put(self, goal_id: str, image: np.ndarray) -> Goal:
         """Store (or replace) a goal image; returns it with its new revision."""
@@ -113,19 +119,42 @@ class GoalStore:
         image = np.ascontiguousarray(image).copy()
         image.setflags(write=False)
         with self._lock:
-            self._revision += 1
-            goal = Goal(goal_id, image, self._revision, time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-            self._db.execute(
-                "INSERT OR REPLACE INTO goals VALUES (?, ?, ?, ?, ?, ?)",
-                (goal_id, image.shape[0], image.shape[1], image.tobytes(), goal.revision, goal.updated_at),
-            )
+            # IMMEDIATE takes the write lock first, so two replicas never hand out the same revision.
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                # A counter row, not MAX(revision): after a delete, an id put again must not get a
+                # revision that some replica still has an embedding cached under.
+                self._db.execute(
+                    "INSERT OR IGNORE INTO goal_revision SELECT 0, COALESCE(MAX(revision), 0) FROM goals"
+                )
+                self._db.execute("UPDATE goal_revision SET last = last + 1")
+                (revision,) = self._db.execute("SELECT last FROM goal_revision").fetchone()
+                stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+                goal = Goal(goal_id, image, revision, stamp)
+                self._db.execute(
+                    "INSERT OR REPLACE INTO goals VALUES (?, ?, ?, ?, ?, ?)",
+                    (
+                        goal_id,
+                        image.shape[0],
+                        image.shape[1],
+                        image.tobytes(),
+                        goal.revision,
+                        goal.updated_at,
+                    ),
+                )
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._sync()  # other replicas' writes up to ours
             self._goals[goal_id] = goal
         return goal
 
     def delete(self, goal_id: str) -> bool:
         with self._lock:
-            found = self._goals.pop(goal_id, None) is not None
-            self._db.execute("DELETE FROM goals WHERE goal_id = ?", (goal_id,))
+            found = self._db.execute("DELETE FROM goals WHERE goal_id = ?", (goal_id,)).rowcount > 0
+            self._sync()
+            self._goals.pop(goal_id, None)
         return found
 
     def record_active(self, name: str, version: int, seen_max: int) -> None:

@@ -20,9 +20,8 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from metric.checkpoint import (
     CheckpointError,
@@ -52,6 +51,17 @@ class ModelState:
     active: ServedVersion | None = None
     refused: dict[int, str] = field(default_factory=dict)
     seen: set[int] = field(default_factory=set)
+    refused_files: dict[int, tuple[tuple[str, int, int], ...]] = field(default_factory=dict)
+    """Each refused version's files (name, size, mtime) when refused: a change means look again."""
+
+
+def files_signature(folder: Path) -> tuple[tuple[str, int, int], ...]:
+    """(name, size, mtime_ns) of the files in a version folder; () if it cannot be read."""
+    try:
+        stats = [(p.name, p.stat()) for p in folder.iterdir() if p.is_file()]
+    except OSError:
+        return ()
+    return tuple(sorted((name, st.st_size, st.st_mtime_ns) for name, st in stats))
 
 
 class Registry:
@@ -108,7 +118,7 @@ class Registry:
         return self._states.get(name)
 
     def ready(self) -> bool:
-        """Every served name that has versions on disk has an active one, and at least one exists."""
+        """At least one served name has an active version (the others may still be loading or empty)."""
         actives = [self._states[n].active for n in self.names() if n in self._states]
         return bool(actives) and any(a is not None for a in actives)
 
@@ -238,19 +248,47 @@ class Registry:
                 state = self._states.setdefault(name, ModelState(name))
                 if state.active is None and name in self._recorded:
                     self._restore(state, *self._recorded.pop(name))
-                new = [v for v in list_versions(self.settings.repo, name) if v not in state.seen]
+                present = list_versions(self.settings.repo, name)
+                if present:  # an empty listing may be a briefly unmounted repository: forget nothing
+                    self._forget_changed(state, set(present))
+                new = [v for v in present if v not in state.seen]
                 # Newest first: a refused newest falls back to the one before it, and older ones
                 # that appeared together are only recorded (ops can still activate them).
                 for version in sorted(new, reverse=True):
                     if state.active is not None and version < state.active.version:
                         break
-                    served = state.loaded.get(version) or self._load(state, version)  # pinned already?
+                    served = self._still_on_disk(state, version) or self._load(state, version)
                     if served is not None:
                         self._switch(state, served)
                         break
                 state.seen.update(new)
                 if new and state.active is not None:
                     self.goals.record_active(name, state.active.version, max(state.seen))
+
+    def _forget_changed(self, state: ModelState, present: set[int]) -> None:
+        """Forget versions whose folder is gone, so that a number saved again is a new version, and
+        look again at refused versions whose files changed (a copy still being written when seen)."""
+        for version in (state.seen | set(state.refused) | set(state.loaded)) - present:
+            state.seen.discard(version)
+            state.refused.pop(version, None)
+            state.refused_files.pop(version, None)
+            served = state.loaded.get(version)
+            if served is not None and served is not state.active:  # the active one keeps answering
+                del state.loaded[version]
+                log.info("%s: version %d was removed from the repository; unloaded it", state.name, version)
+        for version, files in list(state.refused_files.items()):
+            if files_signature(version_path(self.settings.repo, state.name, version)) != files:
+                del state.refused[version], state.refused_files[version]
+                state.seen.discard(version)
+                log.info("%s: refused version %d changed on disk; checking it again", state.name, version)
+
+    def _still_on_disk(self, state: ModelState, version: int) -> ServedVersion | None:
+        """A loaded version (pinned before the poller saw it), if its folder still holds those weights."""
+        served = state.loaded.get(version)
+        if served is None:
+            return None
+        on_disk = self._manifest_on_disk(state.name, version)
+        return served if on_disk and on_disk["weights_sha256"] == served.manifest.weights_sha256 else None
 
     def _restore(self, state: ModelState, version: int, seen_max: int) -> None:
         """After a restart: the recorded active version again, and versions it had seen stay seen."""
@@ -272,12 +310,11 @@ class Registry:
             raise ServiceError(404, f"unknown model {name!r}; served: {self.names()}")
         with self._lock:
             state = self._states.setdefault(name, ModelState(name))
-            served = state.loaded.get(version)
+            # Loaded is not enough: a version removed from the repository is not to come back.
+            if version not in list_versions(self.settings.repo, name):
+                raise ServiceError(404, f"model {name!r} has no version {version} in {self.settings.repo}")
+            served = self._still_on_disk(state, version)
             if served is None:
-                if version not in list_versions(self.settings.repo, name):
-                    raise ServiceError(
-                        404, f"model {name!r} has no version {version} in {self.settings.repo}"
-                    )
                 state.seen.add(version)
                 served = self._load(state, version)
                 if served is None:
@@ -298,9 +335,10 @@ class Registry:
         try:
             loaded = load_version(path, self.device)
             served = ServedVersion(state.name, version, loaded.encoder, loaded.manifest, self.device)
-            self._warm_up(served)
+            served.warm_up(self.settings.max_batch)
             if self.settings.precision == "bf16":
-                self._try_bf16(served)
+                goals = [g.image for g in self.goals.all()[:16]]
+                served.try_bf16(goals, self.settings.bf16_tolerance)
             count = served.embed_goals(self.goals.all(), self.settings.max_batch)
         except CheckpointError as exc:
             self._refuse(state, version, str(exc))
@@ -309,6 +347,7 @@ class Registry:
             self._refuse(state, version, f"{path}: {type(exc).__name__}: {exc}")
             return None
         state.refused.pop(version, None)
+        state.refused_files.pop(version, None)
         log.info(
             "loaded %s version %d on %s in %.2fs (%d goals embedded)",
             state.name,
@@ -319,40 +358,9 @@ class Registry:
         )
         return served
 
-    def _warm_up(self, served: ServedVersion) -> None:
-        size, dim = served.image_size, served.manifest.latent_dim
-        for n in sorted({1, min(8, self.settings.max_batch)}):
-            out = served.forward(np.zeros((n, size, size, 3), dtype=np.uint8))
-            if out.shape != (n, dim):
-                raise CheckpointError(f"warm-up output has shape {list(out.shape)}, expected {[n, dim]}")
-            if not np.isfinite(out).all():
-                raise CheckpointError("warm-up output holds NaN or infinity")
-
-    def _try_bf16(self, served: ServedVersion) -> None:
-        """Serve `served` in bf16 only if its embeddings of probe images stay within the tolerance."""
-        size = served.image_size
-        probes = [np.zeros((1, size, size, 3), np.uint8), bf16_probe_images(size)]
-        goals = [g.image for g in self.goals.all()[:16] if g.image.shape[:2] == (size, size)]
-        if goals:
-            probes.append(np.stack(goals))
-        batch = np.concatenate(probes)
-        error = float(np.abs(served.forward(batch, "bf16") - served.forward(batch, "fp32")).max())
-        tolerance = self.settings.bf16_tolerance
-        if np.isfinite(error) and error <= tolerance:
-            served.precision = "bf16"
-            log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", served.name, served.version, error)
-        else:
-            log.warning(
-                "%s version %d stays in fp32: bf16 moves its embeddings by %.4f > bf16_tolerance %.4f",
-                served.name,
-                served.version,
-                error,
-                tolerance,
-            )
-        served.bf16_error = error
-
     def _refuse(self, state: ModelState, version: int, reason: str) -> None:
         state.refused[version] = reason
+        state.refused_files[version] = files_signature(version_path(self.settings.repo, state.name, version))
         self.metrics.refused.labels(state.name).inc()
         log.warning("refused %s version %d: %s", state.name, version, reason)
 

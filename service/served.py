@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
 import torch
 from torch import nn
 
-from metric.checkpoint import Manifest
+from metric.checkpoint import CheckpointError, Manifest
 from service.goals import Goal
+
+log = logging.getLogger("dpn.service")
 
 
 class ServedVersion:
@@ -49,6 +52,38 @@ class ServedVersion:
         ):
             batch = torch.from_numpy(images).to(self.device, non_blocking=True)
             return self.encoder(batch).float().cpu().numpy()
+
+    def warm_up(self, max_batch: int) -> None:
+        """A first pass at batch 1 and 8, whose output must be finite and of the manifest's size."""
+        size, dim = self.image_size, self.manifest.latent_dim
+        for n in sorted({1, min(8, max_batch)}):
+            out = self.forward(np.zeros((n, size, size, 3), dtype=np.uint8))
+            if out.shape != (n, dim):
+                raise CheckpointError(f"warm-up output has shape {list(out.shape)}, expected {[n, dim]}")
+            if not np.isfinite(out).all():
+                raise CheckpointError("warm-up output holds NaN or infinity")
+
+    def try_bf16(self, goal_images: list[np.ndarray], tolerance: float) -> None:
+        """Serve in bf16 only if the embeddings of probe images (and goals) stay within `tolerance`."""
+        size = self.image_size
+        probes = [np.zeros((1, size, size, 3), np.uint8), bf16_probe_images(size)]
+        fitting = [g for g in goal_images if g.shape[:2] == (size, size)]
+        if fitting:
+            probes.append(np.stack(fitting))
+        batch = np.concatenate(probes)
+        error = float(np.abs(self.forward(batch, "bf16") - self.forward(batch, "fp32")).max())
+        if np.isfinite(error) and error <= tolerance:
+            self.precision = "bf16"
+            log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", self.name, self.version, error)
+        else:
+            log.warning(
+                "%s version %d stays in fp32: bf16 moves its embeddings by %.4f > bf16_tolerance %.4f",
+                self.name,
+                self.version,
+                error,
+                tolerance,
+            )
+        self.bf16_error = error
 
     def goal_embedding(self, goal: Goal) -> np.ndarray | None:
         cached = self._goal_cache.get(goal.goal_id)

@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -44,6 +44,14 @@ from service.settings import Settings
 log = logging.getLogger("dpn.service")
 
 REPLY_TIMEOUT_S = 30.0
+
+
+def _result(future: Future[Any]) -> Any:
+    """A batch's result; a pass stuck past REPLY_TIMEOUT_S is the server's trouble (503), not a bug (500)."""
+    try:
+        return future.result(timeout=REPLY_TIMEOUT_S)
+    except TimeoutError as exc:
+        raise ServiceError(503, f"the forward pass took over {REPLY_TIMEOUT_S:g} s; retry") from exc
 
 
 def _pin(meta: dict[str, Any]) -> tuple[str | None, int | None]:
@@ -207,7 +215,7 @@ class ZenohServer:
         job = self.inference.start_embed(
             frames[0], self.registry.resolve(model, version), inline=self._inline()
         )
-        embeddings = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
+        embeddings = job.finish(_result(job.future))
         served = job.served
         return encode_frames(embeddings), FRAME_MEDIA_TYPE, {"model": served.name, "version": served.version}
 
@@ -226,7 +234,7 @@ class ZenohServer:
         job = self.inference.start_reward(
             frames[0], served, goal_id=goal_id, goal_image=goal_image, inline=self._inline()
         )
-        rewards, distances = job.finish(job.future.result(timeout=REPLY_TIMEOUT_S))
+        rewards, distances = job.finish(_result(job.future))
         return (
             encode_frames(rewards, distances),
             FRAME_MEDIA_TYPE,

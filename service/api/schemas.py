@@ -30,7 +30,11 @@ class RewardRequest(Pin):
     goal_image: str | None = Field(default=None, description=f"a goal image, {B64_PNG}")
 
 
-class GoalRequest(Pin):
+class GoalRequest(BaseModel):
+    """A goal is embedded by every loaded version, so it takes no model or version."""
+
+    model_config = ConfigDict(extra="forbid")
+
     image: str = Field(description=f"the goal image, {B64_PNG}")
 
 

@@ -146,8 +146,17 @@ def test_a_goal_registered_on_one_replica_resolves_on_another(cluster: Cluster) 
     put = httpx.put(f"{first.url}/v1/goals/shared-goal", json={"image": encode_png(images(1, 77)[0])})
     assert put.status_code == 200, put.text
     body = {"images": [encode_png(images(1, 78)[0])], "goal_id": "shared-goal"}
-    assert httpx.post(f"{first.url}/v1/reward", json=body).status_code == 200
-    assert httpx.post(f"{second.url}/v1/reward", json=body).status_code == 200
+    before = httpx.post(f"{first.url}/v1/reward", json=body)
+    assert before.status_code == 200
+    assert httpx.post(f"{second.url}/v1/reward", json=body).json()["rewards"] == before.json()["rewards"]
+    # Replaced on the second, then deleted on the first: each replica serves what the other wrote.
+    replaced = httpx.put(f"{second.url}/v1/goals/shared-goal", json={"image": encode_png(images(1, 79)[0])})
+    assert replaced.status_code == 200
+    after = httpx.post(f"{first.url}/v1/reward", json=body).json()["rewards"]
+    assert after != before.json()["rewards"]
+    assert httpx.post(f"{second.url}/v1/reward", json=body).json()["rewards"] == after
+    assert httpx.delete(f"{first.url}/v1/goals/shared-goal").status_code == 200
+    assert httpx.post(f"{second.url}/v1/reward", json=body).status_code == 404
 
 
 def test_find_workers_lists_the_live_sim_workers(cluster: Cluster) -> None:

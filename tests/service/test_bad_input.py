@@ -33,7 +33,12 @@ def png16_rgb(size: int = SIZE) -> str:
 
     rows = b"".join(b"\0" + b"\xab\xcd" * 3 * size for _ in range(size))  # filter 0 + RGB16 pixels
     ihdr = struct.pack(">IIBBBBB", size, size, 16, 2, 0, 0, 0)
-    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    png = (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
     return base64.b64encode(png).decode()
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterator
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -83,23 +84,33 @@ def test_batcher_splits_rows_carries_overflow_and_keeps_versions_apart(repo: Pat
     ]
     batcher.start()
     try:
-        barrier = threading.Barrier(len(blocks))
-        futures_by_index: dict[int, object] = {}
-
-        def submit(i: int) -> None:
-            barrier.wait()
-            futures_by_index[i] = batcher.submit(*blocks[i])
-
-        threads = [threading.Thread(target=submit, args=(i,)) for i in range(len(blocks))]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        for i, (version, batch) in enumerate(blocks):
-            got = futures_by_index[i].result(timeout=30)  # type: ignore[attr-defined]
-            want = direct_embeddings(repo, version.version, batch)
-            np.testing.assert_allclose(got, want, atol=1e-5)
-        # 8 images never fit one pass of 5, and two versions never share one.
-        assert batcher.passes >= 2
+        submit_together(batcher, blocks, repo)
+        assert batcher.passes >= 2  # two versions never share a pass
+        # One version, 2 + 2 + 3 images at max_batch 5: whatever order they arrive in, one pass takes
+        # what fits and the block left over is carried into exactly one more.
+        passes = batcher.passes
+        submit_together(
+            batcher, [(v1, images(2, seed=5)), (v1, images(2, seed=6)), (v1, images(3, seed=7))], repo
+        )
+        assert batcher.passes - passes == 2
     finally:
         batcher.stop()
+
+
+def submit_together(batcher: Batcher, blocks: list[tuple[ServedVersion, np.ndarray]], repo: Path) -> None:
+    """Submit the blocks from one thread each at once; check every result against a direct pass."""
+    barrier = threading.Barrier(len(blocks))
+    futures_by_index: dict[int, Future[np.ndarray]] = {}
+
+    def submit(i: int) -> None:
+        barrier.wait()
+        futures_by_index[i] = batcher.submit(*blocks[i])
+
+    threads = [threading.Thread(target=submit, args=(i,)) for i in range(len(blocks))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i, (version, batch) in enumerate(blocks):
+        got = futures_by_index[i].result(timeout=30)
+        np.testing.assert_allclose(got, direct_embeddings(repo, version.version, batch), atol=1e-5)

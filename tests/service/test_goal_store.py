@@ -55,6 +55,26 @@ def test_store_revisions_grow_across_reopen(tmp_path: Path) -> None:
     store.close()
 
 
+def test_replicas_sharing_the_file_see_each_others_puts_replaces_and_deletes(tmp_path: Path) -> None:
+    a, b = GoalStore(tmp_path / "g.sqlite"), GoalStore(tmp_path / "g.sqlite")
+    try:
+        first = a.put("g", images(1, seed=1)[0])
+        assert b.get("g") is not None and b.get("g").revision == first.revision  # type: ignore[union-attr]
+        replaced = a.put("g", images(1, seed=2)[0])
+        np.testing.assert_array_equal(b.get("g").image, images(1, seed=2)[0])  # type: ignore[union-attr]
+        from_b = b.put("h", images(1, seed=3)[0])
+        assert len({first.revision, replaced.revision, from_b.revision}) == 3
+        assert [g.goal_id for g in a.all()] == ["g", "h"]
+        assert a.delete("g") and b.get("g") is None
+        # Put again after a delete: a revision no replica can hold a cached embedding for.
+        again = b.put("g", images(1, seed=4)[0])
+        assert again.revision > max(first.revision, replaced.revision, from_b.revision)
+        assert a.get("g").revision == again.revision  # type: ignore[union-attr]
+    finally:
+        a.close()
+        b.close()
+
+
 def test_without_a_configured_token_admin_calls_are_refused(tmp_path: Path) -> None:
     repo = make_repo(tmp_path, versions=1)
     with running(settings_for(repo, admin_token=None)) as server, server.client() as client:

@@ -132,8 +132,18 @@ BAD = {
     "over max_batch": (encode_frames(images(17)), None, 413, "max_batch"),
     "two frames to embed": (encode_frames(images(1), images(1)), None, 400, "one frame"),
     "attachment not json": (encode_frames(images(1)), b"\xff{", 400, "attachment is not UTF-8 JSON"),
-    "attachment int over 4300 digits": (encode_frames(images(1)), b'{"v": ' + b"1" * 5000 + b"}", 400, "not UTF-8 JSON"),
-    "attachment nested too deep": (encode_frames(images(1)), b"[" * 100_000 + b"]" * 100_000, 400, "not UTF-8 JSON"),
+    "attachment int over 4300 digits": (
+        encode_frames(images(1)),
+        b'{"v": ' + b"1" * 5000 + b"}",
+        400,
+        "not UTF-8 JSON",
+    ),
+    "attachment nested too deep": (
+        encode_frames(images(1)),
+        b"[" * 100_000 + b"]" * 100_000,
+        400,
+        "not UTF-8 JSON",
+    ),
     "version not int": (encode_frames(images(1)), b'{"version": "2"}', 400, "'version' must be an integer"),
     "unknown model": (encode_frames(images(1)), b'{"model": "nope"}', 404, "unknown model 'nope'"),
 }
