@@ -191,11 +191,16 @@ class Experiment:
             args = self._train_args(method, data)
             run_dir = self.out / "train" / method
             try:
-                saved = json.loads((run_dir / STATE_JSON).read_text())["config"]
-                if all(saved.get(k) == v for k, v in expected.items() if k not in RESUME_FREE_FIELDS):
+                state = json.loads((run_dir / STATE_JSON).read_text())
+                saved = state["config"]
+                if (
+                    all(saved.get(k) == v for k, v in expected.items() if k not in RESUME_FREE_FIELDS)
+                    and state.get("dataset_fingerprint", dataset.fingerprint) == dataset.fingerprint
+                    and int(state["step"]) <= int(expected["steps"])
+                ):
                     args.append("--resume")
                     self.say(f"{method}: resuming the interrupted training in {run_dir}")
-            except (OSError, json.JSONDecodeError, KeyError):
+            except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
                 pass
             total = float(expected["steps"])
             progress = lambda d=run_dir: last_csv_value(d / "train.csv", "step")  # noqa: E731

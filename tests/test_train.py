@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -159,6 +160,8 @@ def test_init_from_refuses_another_architecture(
         (["--method", "nope"], "--method"),
         (["--steps", "0"], "--steps"),
         (["--preset", "huge"], "--preset"),
+        (["--huber-delta", "0"], "--huber-delta"),
+        (["--val-fraction", "1.5"], "--val-fraction"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(
@@ -187,6 +190,42 @@ def test_resume_of_a_run_saved_before_an_option_existed(
     state.write_text(json.dumps(meta))  # split_seed missing again
     assert main(run(reacher, tmp_path, "--steps", "6", "--resume", "--split-seed", "3")) == 2
     assert "split_seed" in capsys.readouterr().err
+
+
+def test_resume_after_an_interruption_logs_each_step_once(reacher: Path, tmp_path: Path) -> None:
+    assert main(run(reacher, tmp_path, "--steps", "10")) == 0
+    # Rows logged after the last save, before a crash: the resumed run logs those steps again.
+    for name, step in (("train.csv", 15), ("val.csv", 15)):
+        with open(tmp_path / "run" / name, "a") as fh:
+            fh.write(f"{step}" + "," * (len(open(tmp_path / "run" / name).readline().split(",")) - 1) + "\n")
+    assert main(run(reacher, tmp_path, "--steps", "20", "--resume")) == 0
+    for name, steps in (("train.csv", [5, 10, 15, 20]), ("val.csv", [10, 20])):
+        with open(tmp_path / "run" / name) as fh:
+            assert [int(float(r["step"])) for r in csv.DictReader(fh)] == steps, name
+
+
+def test_resume_refuses_a_dataset_collected_again(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "data"
+    shutil.copytree(reacher, data)
+    assert main(run(data, tmp_path, "--steps", "4")) == 0
+    argv = ["--env", "reacher", "--episodes", "40", "--size", "32", "--seed", "7", "--out", str(data), "--overwrite"]
+    assert sim.collect.main(argv) == 0
+    capsys.readouterr()
+    assert main(run(data, tmp_path, "--steps", "8", "--resume")) == 2
+    assert "collected again" in capsys.readouterr().err
+
+
+def test_resume_at_or_past_steps(reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(run(reacher, tmp_path, "--steps", "4", "--val-every", "100")) == 0
+    capsys.readouterr()
+    assert main(run(reacher, tmp_path, "--steps", "2", "--resume", "--val-every", "100")) == 2
+    assert "--steps" in capsys.readouterr().err
+    # At --steps exactly nothing trains, but the version exported still carries its validation.
+    assert main(run(reacher, tmp_path, "--steps", "4", "--resume", "--val-every", "100")) == 0
+    manifest = load_version(version_path(tmp_path / "models", "reach", 2)).manifest
+    assert manifest.steps_trained == 4 and "action_mse_d0_over_floor" in manifest.validation_metrics
 
 
 def test_resume_without_state_is_a_usage_error(

@@ -52,6 +52,22 @@ class CsvLog:
             with open(path, newline="") as fh:
                 self.columns = next(csv.reader(fh), None)
 
+    def keep_until(self, step: int) -> None:
+        """Drop rows logged after `step` (a resumed run logs them again from its saved state)."""
+        if self.columns is None:
+            return
+        with open(self.path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        kept = [r for r in rows if float(r.get("step") or 0) <= step]
+        if len(kept) == len(rows):
+            return
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, self.columns, extrasaction="ignore", restval="")
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(tmp, self.path)
+
     def write(self, row: dict[str, float]) -> None:
         new = self.columns is None
         if self.columns is None:
@@ -71,6 +87,7 @@ def save_state(
     rng: np.random.Generator,
     config: TrainConfig,
     world_size: int = 1,
+    dataset_fingerprint: str = "",
 ) -> None:
     """Weights, optimiser moments and RNGs as safetensors; everything else as JSON. Never a pickle."""
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in method.state_dict().items()}
@@ -88,6 +105,7 @@ def save_state(
     meta = {
         "step": step,
         "world_size": world_size,
+        "dataset_fingerprint": dataset_fingerprint,
         "config": config_dict(config),
         "param_groups": opt["param_groups"],
         "optim_scalars": scalars,
@@ -115,8 +133,17 @@ def load_state(
     rng: np.random.Generator,
     config: TrainConfig,
     world_size: int = 1,
+    dataset_fingerprint: str = "",
 ) -> int:
     meta, tensors = _read_state(run_dir, "--resume")
+    saved_data = meta.get("dataset_fingerprint") or dataset_fingerprint  # older states did not record it
+    if saved_data != dataset_fingerprint:
+        raise UsageError(
+            f"--resume: the saved run trained on dataset {saved_data[:12]}, but {config.data} now holds "
+            f"{dataset_fingerprint[:12]} (collected again?); start afresh without --resume"
+        )
+    if int(meta["step"]) > config.steps:
+        raise UsageError(f"--steps: the saved run is already at step {meta['step']}, past --steps {config.steps}")
     saved, current = meta["config"], config_dict(config)
     # An option added after the run was saved did not exist then: the run had its default.
     defaults = config_dict(TrainConfig())

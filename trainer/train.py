@@ -28,7 +28,6 @@ import tyro
 from tqdm import tqdm
 
 from metric.checkpoint import Manifest, save_version, version_path
-from metric.reward import HUBER_DELTA
 from sim.dataset import Dataset, DatasetError, SegmentSampler
 from trainer import distributed
 from trainer.config import METHOD_NAMES, PRESETS, TrainConfig
@@ -84,6 +83,10 @@ def check_config(config: TrainConfig) -> None:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
     if config.lr <= 0:
         raise UsageError(f"--lr: must be > 0, got {config.lr}")
+    if config.huber_delta <= 0:
+        raise UsageError(f"--huber-delta: must be > 0, got {config.huber_delta}")
+    if not 0.0 < config.val_fraction < 1.0:
+        raise UsageError(f"--val-fraction: must be in (0, 1), got {config.val_fraction}")
     if config.init_from is not None and not (Path(config.init_from) / STATE_JSON).is_file():
         raise UsageError(f"--init-from: {config.init_from} holds no training state ({STATE_JSON})")
     if config.device not in ("auto", "cpu", "cuda"):
@@ -152,7 +155,7 @@ def export(
     return save_version(
         config.repo, name, method.encoder, method.encoder_config, config.method,
         dataset_fingerprint=dataset.fingerprint, steps_trained=step, validation_metrics=finite,
-        training_config={**config_dict(config), "world_size": world_size}, huber_delta=config.huber_delta or HUBER_DELTA,
+        training_config={**config_dict(config), "world_size": world_size}, huber_delta=config.huber_delta,
         reward_reduction=method.reward_reduction,
     )  # fmt: skip
 
@@ -215,7 +218,9 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
         for i in range(0, config.val_segments, chunk)
     ]
     optimizer = torch.optim.Adam(method.parameters(), lr=config.lr)
-    step = load_state(run_dir, method, optimizer, rng, config, rank.world_size) if config.resume else 0
+    step = 0
+    if config.resume:
+        step = load_state(run_dir, method, optimizer, rng, config, rank.world_size, dataset.fingerprint)
     if config.init_from is not None and not config.resume:
         from_step = load_weights(Path(config.init_from), method)
         log(f"initialised from {config.init_from} (its step {from_step}); optimiser and step start afresh")
@@ -233,6 +238,8 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
     if rank.is_main:
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if config.resume else None)
         train_csv, val_csv = CsvLog(run_dir / "train.csv"), CsvLog(run_dir / "val.csv")
+        for csv_log in (train_csv, val_csv):
+            csv_log.keep_until(step)  # rows logged after the saved state come again
     log(f"{config.method} on {config.data} ({len(train_idx)} train / {len(val_idx)} val episodes, {size}px), "
         f"device {device}, floor Var(a) per dim {np.round(floors[0], 4).tolist()}")  # fmt: skip
     if rank.distributed:
@@ -296,12 +303,14 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
                     f"floor in dims {stuck}: the planner is not carrying the goal image to those actions"
                 )
         if step % config.save_every == 0 or step == config.steps:
-            save_state(run_dir, method, optimizer, step, rng, config, rank.world_size)
+            save_state(run_dir, method, optimizer, step, rng, config, rank.world_size, dataset.fingerprint)
     bar.close()
     distributed.check_ranks_agree(method, rank, run_dir / RANKS_JSON)  # collective: every rank calls it
     if not rank.is_main:
         return None
     writer.close()
+    if not val:  # resumed at --steps exactly: nothing ran, but the version still gets its metrics
+        val = validate(method, val_segments, device, floors)
     manifest = export(method, config, name, dataset, step, val, rank.world_size)
     wall = time.monotonic() - started
     log(f"trained {step} steps in {wall:.0f} s this session")
