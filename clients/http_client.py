@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
+from urllib.parse import quote
 
 import httpx
 import numpy as np
@@ -234,7 +234,7 @@ class RewardClient:
     def put_goal(self, goal_id: str, image: Any) -> GoalInfo:
         """Register (or replace) a goal image under `goal_id`."""
         array = as_image(image, "image")
-        path = f"/v1/goals/{goal_id}"
+        path = f"/v1/goals/{quote(goal_id, safe='')}"
         if self.encoding == "npy":
             response = self._send(
                 "PUT", path, content=encode_npy(array), headers={"Content-Type": NPY_MEDIA_TYPE}
@@ -248,10 +248,12 @@ class RewardClient:
 
     def goal_image(self, goal_id: str) -> np.ndarray:
         """The stored goal image, uint8 [H, W, 3]."""
-        return _npy_reply(self._send("GET", f"/v1/goals/{goal_id}", headers={"Accept": NPY_MEDIA_TYPE}))
+        return _npy_reply(
+            self._send("GET", f"/v1/goals/{quote(goal_id, safe='')}", headers={"Accept": NPY_MEDIA_TYPE})
+        )
 
     def delete_goal(self, goal_id: str) -> GoalInfo:
-        return goal_info(self._send("DELETE", f"/v1/goals/{goal_id}").json())
+        return goal_info(self._send("DELETE", f"/v1/goals/{quote(goal_id, safe='')}").json())
 
     # ------------------------------------------------------------ models and versions
 
@@ -261,7 +263,7 @@ class RewardClient:
 
     def model_info(self, name: str | None = None) -> ModelInfo:
         name = name or self.model or self._default_model()
-        return model_info(self._send("GET", f"/v1/models/{name}").json())
+        return model_info(self._send("GET", f"/v1/models/{quote(name, safe='')}").json())
 
     def active_version(self, name: str | None = None) -> int:
         info = self.model_info(name)
@@ -272,7 +274,11 @@ class RewardClient:
     def activate(self, version: int, name: str | None = None) -> ModelInfo:
         """Make `version` active (admin: needs the token). Also how a rollback is done."""
         name = name or self.model or self._default_model()
-        return model_info(self._send("POST", f"/v1/models/{name}/activate", json={"version": version}).json())
+        return model_info(
+            self._send(
+                "POST", f"/v1/models/{quote(name, safe='')}/activate", json={"version": version}
+            ).json()
+        )
 
     def pin(self, version: int | None = None) -> int:
         """Pin every later call to `version` (default: the version active now); returns it."""
@@ -384,18 +390,3 @@ def _detail(response: httpx.Response) -> str:
     if isinstance(detail, list):  # FastAPI's own validation errors
         detail = "; ".join(str(d.get("msg", d)) for d in detail)
     return str(detail) if detail else (response.text[:500] or response.reason_phrase)
-
-
-class CountingTransport(httpx.HTTPTransport):
-    """An httpx transport that counts the requests it sends by path (and calls `on_request`)."""
-
-    def __init__(self, on_request: Callable[[httpx.Request], None] | None = None, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        self.counts: dict[str, int] = {}
-        self.on_request = on_request
-
-    def handle_request(self, request: httpx.Request) -> httpx.Response:
-        self.counts[request.url.path] = self.counts.get(request.url.path, 0) + 1
-        if self.on_request is not None:
-            self.on_request(request)
-        return super().handle_request(request)

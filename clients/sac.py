@@ -32,8 +32,9 @@ from stable_baselines3.common.vec_env import VecEnv
 from clients.envs import make_vec_env, model_image_size, register_goal
 from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
+from clients.results import ClientError
 from clients.sim_worker import Config as WorkerConfig
-from clients.worker_vec_env import WorkerVecEnv, local_workers, zenoh_workers
+from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
 from clients.wrappers import EnvRewardVecEnv, NegDistanceVecEnv, RewardTransform, ServiceRewardVecEnv
 
 log = logging.getLogger("clients.sac")
@@ -254,6 +255,13 @@ def check_config(config: Config) -> None:
             raise ValueError(f"{flag}: must be >= {low}, got {value}")
     if config.gradient_steps == 0 or config.gradient_steps < -1:
         raise ValueError(f"--gradient-steps: must be >= 1 or -1, got {config.gradient_steps}")
+    if config.reward not in ("zenoh", "env") and not config.reward.startswith(("http://", "https://")):
+        raise ValueError(f"--reward: must be an http(s) URL, 'zenoh' or 'env', got {config.reward!r}")
+    if (config.reward == "zenoh" or config.workers == "zenoh") and not config.zenoh_connect:
+        # Scouting is off in our Zenoh configs: without an endpoint nothing would ever answer.
+        raise ValueError("--zenoh-connect: required with --reward zenoh or --workers zenoh")
+    if config.version is not None and config.follow_active:
+        raise ValueError("--version: pins one version; --follow-active follows the active one: pick one")
 
 
 def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
@@ -325,7 +333,10 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
         )
         episodes = EpisodeLog(train_writer, train_file.flush)
         model.learn(config.steps, callback=CallbackList([episodes, evaluation, *extra, *callbacks]))
-        final = evaluation.evaluate()
+        # The last scheduled evaluation may already be at the final step: not twice in eval.csv.
+        last = evaluation.results[-1] if evaluation.results else None
+        at_end = last is not None and last["timesteps"] == model.num_timesteps
+        final = last if at_end and last is not None else evaluation.evaluate()
     venv.close()
     evaluation.envs.close()
     result = {
@@ -363,7 +374,11 @@ def main(argv: list[str]) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         handlers=[logging.StreamHandler(), logging.FileHandler(config.out / "rl.log")],
     )
-    result = train(config)
+    try:
+        result = train(config)
+    except (ClientError, WorkerError, ValueError) as exc:  # the service or a worker said no, or is down
+        print(f"dpn rl: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     print(
         f"final true goal distance: {result['final_goal_distance']:.4f} m after {result['steps']} steps "
         f"(reward model version {result['model_version']}, reward {result['reward_transform'] or 'env'}); "

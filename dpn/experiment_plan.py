@@ -124,9 +124,11 @@ def make_plan(cfg: ExperimentConfig) -> Plan:
     for option in ("rl_steps", "train_freq", "eval_every", "eval_episodes"):
         if getattr(cfg, option) < 1:
             raise UsageError(f"--{option.replace('_', '-')}: must be >= 1, got {getattr(cfg, option)}")
-    for option in ("learning_starts", "gradient_steps", "jobs"):
+    for option in ("learning_starts", "jobs"):
         if getattr(cfg, option) < 0:
             raise UsageError(f"--{option.replace('_', '-')}: must be >= 0, got {getattr(cfg, option)}")
+    if cfg.gradient_steps == 0 or cfg.gradient_steps < -1:  # dpn rl's (and SB3's) rule
+        raise UsageError(f"--gradient-steps: must be >= 1 or -1, got {cfg.gradient_steps}")
     if cfg.train_steps is not None and cfg.train_steps < 1:
         raise UsageError(f"--train-steps: must be >= 1, got {cfg.train_steps}")
     if cfg.data is not None and not cfg.data.is_dir():

@@ -247,3 +247,20 @@ def test_true_pos_keeps_only_the_named_points() -> None:
     everything, all_names = select_true_pos(episodes, manifest, "")
     assert all_names == ["target", "distractor"] and everything["true_pos"] is not episodes["true_pos"]
     np.testing.assert_array_equal(everything["true_pos"], episodes["true_pos"])
+
+
+def test_models_that_held_out_different_episodes_are_not_scored_together(
+    data: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    repo = tmp_path / "models"
+    for name, split_seed in (("a", 0), ("b", 1)):
+        config = {"val_fraction": 0.25, "split_seed": split_seed, "seed": 0}
+        save_version(
+            repo, name, build_encoder(CONV), CONV, method="dpn", steps_trained=5, training_config=config
+        )
+    argv = ["--repo", str(repo), "--data", str(data), "--out", str(tmp_path / "out"), "--names", "a,b"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--split-seed" in err and "'a:1': (0.25, 0)" in err and "'b:1': (0.25, 1)" in err
+    # Chosen explicitly, the split is the user's call.
+    assert main([*argv, "--split-seed", "0", "--val-fraction", "0.25", "--goals", "2"]) == 0

@@ -157,6 +157,12 @@ def test_bad_input_names_the_option(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "--methods" in err and "frobnicate" in err and "Traceback" not in err
     assert main(["--tasks", "0,x", "--out", str(tmp_path)]) == 2
     assert "--tasks" in capsys.readouterr().err
+    # dpn rl's rule for --gradient-steps, checked before anything is collected or trained.
+    assert main(["--gradient-steps", "0", "--out", str(tmp_path)]) == 2
+    assert "--gradient-steps" in capsys.readouterr().err
+    from dpn.experiment_plan import ExperimentConfig, make_plan
+
+    assert make_plan(ExperimentConfig(gradient_steps=-1)).methods
 
 
 def test_demo_is_a_small_cpu_experiment_of_dpn_against_pixel() -> None:

@@ -195,9 +195,11 @@ def test_resume_of_a_run_saved_before_an_option_existed(
 def test_resume_after_an_interruption_logs_each_step_once(reacher: Path, tmp_path: Path) -> None:
     assert main(run(reacher, tmp_path, "--steps", "10")) == 0
     # Rows logged after the last save, before a crash: the resumed run logs those steps again.
-    for name, step in (("train.csv", 15), ("val.csv", 15)):
-        with open(tmp_path / "run" / name, "a") as fh:
-            fh.write(f"{step}" + "," * (len(open(tmp_path / "run" / name).readline().split(",")) - 1) + "\n")
+    for name in ("train.csv", "val.csv"):
+        path = tmp_path / "run" / name
+        columns = path.read_text().splitlines()[0].count(",")
+        with open(path, "a") as fh:
+            fh.write("15" + "," * columns + "\n")
     assert main(run(reacher, tmp_path, "--steps", "20", "--resume")) == 0
     for name, steps in (("train.csv", [5, 10, 15, 20]), ("val.csv", [10, 20])):
         with open(tmp_path / "run" / name) as fh:
@@ -210,7 +212,19 @@ def test_resume_refuses_a_dataset_collected_again(
     data = tmp_path / "data"
     shutil.copytree(reacher, data)
     assert main(run(data, tmp_path, "--steps", "4")) == 0
-    argv = ["--env", "reacher", "--episodes", "40", "--size", "32", "--seed", "7", "--out", str(data), "--overwrite"]
+    argv = [
+        "--env",
+        "reacher",
+        "--episodes",
+        "40",
+        "--size",
+        "32",
+        "--seed",
+        "7",
+        "--out",
+        str(data),
+        "--overwrite",
+    ]
     assert sim.collect.main(argv) == 0
     capsys.readouterr()
     assert main(run(data, tmp_path, "--steps", "8", "--resume")) == 2

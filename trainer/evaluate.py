@@ -145,18 +145,29 @@ def load_models(repo: Path, refs: Sequence[ModelRef], device: str = "cpu") -> li
     return loaded
 
 
+def _trained_split(config: dict[str, Any]) -> tuple[float, int]:
+    return float(config.get("val_fraction", 0.1)), int(config.get("split_seed", config.get("seed", 0)))
+
+
 def _split(dataset: Dataset, cfg: EvalConfig, models: Sequence[LoadedModel]) -> tuple[np.ndarray, float, int]:
-    """Held-out episodes: the split the (first) model was trained with unless given explicitly."""
-    trained = next((m.manifest.training_config for m in models if m.manifest.training_config), {})
-    fraction = cfg.val_fraction if cfg.val_fraction is not None else float(trained.get("val_fraction", 0.1))
-    split_seed = (
-        cfg.split_seed
-        if cfg.split_seed is not None
-        else int(trained.get("split_seed", trained.get("seed", 0)))
-    )
+    """Held-out episodes: the split the trained models were trained with unless given explicitly."""
+    splits = {
+        f"{m.manifest.name}:{m.manifest.version}": _trained_split(m.manifest.training_config)
+        for m in models
+        if m.manifest.training_config and m.manifest.steps_trained > 0
+    }
+    if len(set(splits.values())) > 1 and (cfg.val_fraction is None or cfg.split_seed is None):
+        # Scoring on the first model's held-out episodes would score the others on their training data.
+        raise EvalError(
+            "--split-seed: the models held out different episodes (val_fraction, split_seed): "
+            f"{splits}; score them separately, or pass --val-fraction and --split-seed to choose one split"
+        )
+    trained_fraction, trained_seed = next(iter(splits.values()), (0.1, 0))
+    fraction = cfg.val_fraction if cfg.val_fraction is not None else trained_fraction
+    split_seed = cfg.split_seed if cfg.split_seed is not None else trained_seed
     try:
         _, val = dataset.split(fraction, split_seed)
-    except ValueError as exc:
+    except (ValueError, DatasetError) as exc:
         raise EvalError(f"--val-fraction: {exc}") from exc
     return val, fraction, split_seed
 

@@ -143,7 +143,9 @@ def load_state(
             f"{dataset_fingerprint[:12]} (collected again?); start afresh without --resume"
         )
     if int(meta["step"]) > config.steps:
-        raise UsageError(f"--steps: the saved run is already at step {meta['step']}, past --steps {config.steps}")
+        raise UsageError(
+            f"--steps: the saved run is already at step {meta['step']}, past --steps {config.steps}"
+        )
     saved, current = meta["config"], config_dict(config)
     # An option added after the run was saved did not exist then: the run had its default.
     defaults = config_dict(TrainConfig())

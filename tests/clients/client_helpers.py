@@ -8,8 +8,11 @@ several test folders have a conftest.py, and `from conftest import` would get wh
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
+
+import httpx
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "service"))
 
@@ -37,3 +40,18 @@ def start(repo: Path, **overrides: Any) -> Any:
 
 
 __all__ = ["NAMESPACE", "TOKEN", "Service", "start"]
+
+
+class CountingTransport(httpx.HTTPTransport):
+    """An httpx transport that counts the requests it sends by path (and calls `on_request`)."""
+
+    def __init__(self, on_request: Callable[[httpx.Request], None] | None = None, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.counts: dict[str, int] = {}
+        self.on_request = on_request
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        self.counts[request.url.path] = self.counts.get(request.url.path, 0) + 1
+        if self.on_request is not None:
+            self.on_request(request)
+        return super().handle_request(request)

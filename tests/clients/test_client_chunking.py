@@ -7,10 +7,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from client_helpers import TOKEN, Service, start
+from client_helpers import TOKEN, CountingTransport, Service, start
 from service_helpers import MODEL, direct_embeddings, images, make_repo, wait_until
 
-from clients.http_client import CountingTransport, RewardClient
+from clients.http_client import RewardClient
 from clients.results import BadRequest
 from clients.zenoh_client import ZenohRewardClient
 

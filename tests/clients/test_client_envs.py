@@ -4,6 +4,7 @@ goes, rope's frames and goal, and bad flags as one-line errors."""
 from __future__ import annotations
 
 import csv
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,7 @@ def test_sac_on_pusher_with_update_schedule_flags(tmp_path: Path) -> None:
     assert len(train) == 3 and all(0 <= float(r["final_goal_distance"]) < 1.0 for r in train)
     # The oracle's reward is the env's, -goal distance, at every step.
     assert all(-100 * 1.0 < float(r["return"]) < 0 for r in train)
-    assert [int(float(r["timesteps"])) for r in rows(out / "eval.csv")][:3] == [100, 200, 300]
+    assert [int(float(r["timesteps"])) for r in rows(out / "eval.csv")] == [100, 200, 300]
 
 
 def test_rope_and_pusher_render_frames_and_goals() -> None:
@@ -101,6 +102,33 @@ def test_bad_flags_are_one_line_errors(
     assert sac.main([*argv, "--reward", "env", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"dpn rl: error: {flag}") and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["--reward", "ftp://x"], "--reward"),
+        (["--reward", "zenoh"], "--zenoh-connect"),
+        (["--reward", "env", "--version", "2", "--follow-active"], "--version"),
+    ],
+)
+def test_bad_reward_settings_are_one_line_errors(
+    argv: list[str], flag: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert sac.main([*argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"dpn rl: error: {flag}") and "Traceback" not in err
+
+
+def test_an_unreachable_service_is_a_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with socket.socket() as sock:  # a port nobody listens on
+        sock.bind(("127.0.0.1", 0))
+        url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+    assert sac.main(["--reward", url, "--retry-s", "0.5", "--steps", "10", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dpn rl: error: Unavailable") and "Traceback" not in err
 
 
 def test_unknown_reward_transform_is_refused_by_the_parser(capsys: pytest.CaptureFixture[str]) -> None:

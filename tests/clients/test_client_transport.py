@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from client_helpers import TOKEN, Service, start
+from client_helpers import TOKEN, CountingTransport, Service, start
 from PIL import Image
 from service_helpers import MODEL, direct_embeddings, free_port, images, make_repo
 
-from clients.http_client import CountingTransport, RetryPolicy, RewardClient
+from clients.http_client import RetryPolicy, RewardClient
 from clients.results import BadRequest, Conflict, NotFound, Unauthorized, Unavailable
 from metric.reward import HUBER_DELTA, distance, reward_from_distance
 
@@ -106,6 +106,13 @@ def test_goals_are_shared_between_zenoh_and_http(service: Service, zclient: Any)
         zclient.delete_goal("from-zenoh")
     with pytest.raises(BadRequest, match="invalid"):
         zclient.put_goal("bad id!", goal)
+    # Ids are one path segment: "?" or "#" in one must not write, read or delete another goal.
+    for bad in ("from-http?v=2", "from-http#1", "a/b"):
+        with pytest.raises(BadRequest if "/" not in bad else NotFound):
+            http.put_goal(bad, goal)
+        with pytest.raises((BadRequest, NotFound)):
+            http.delete_goal(bad)
+    np.testing.assert_array_equal(http.goal_image("from-http"), other)
     http.close()
 
 

@@ -11,13 +11,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from client_helpers import TOKEN, Service, start
+from client_helpers import TOKEN, CountingTransport, Service, start
 from service_helpers import MODEL, free_port, make_repo
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
 from clients.envs import make_vec_env, register_goal
-from clients.http_client import CountingTransport, RetryPolicy, RewardClient
+from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.wrappers import RewardTransform, ServiceReward, ServiceRewardVecEnv
 
