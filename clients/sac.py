@@ -19,12 +19,11 @@ import json
 import logging
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv
@@ -33,14 +32,12 @@ from clients.envs import make_vec_env, model_image_size, register_goal
 from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.results import ClientError
+from clients.sac_callbacks import DISTRACTOR, EpisodeLog, Evaluation
 from clients.sim_worker import Config as WorkerConfig
 from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
 from clients.wrappers import EnvRewardVecEnv, NegDistanceVecEnv, RewardTransform, ServiceRewardVecEnv
 
 log = logging.getLogger("clients.sac")
-
-DISTRACTOR = "distractor_displacement"
-"""The `info` key of envs whose task has a distractor (pusher): evaluations also report its final value."""
 
 
 @dataclass
@@ -64,7 +61,7 @@ class Config:
     steps: int = 20_000
     """Env steps to train for (summed over envs)."""
     n_envs: int = 1
-    """Envs per VecEnv (per worker with --workers local|zenoh)."""
+    """Envs per VecEnv (per worker with --workers local; with --workers zenoh each worker's own --n-envs)."""
     workers: Literal["none", "local", "zenoh"] = "none"
     """Where envs run: in the learner, in local subprocess workers, or in `dpn sim-worker`s over Zenoh."""
     n_workers: int = 1
@@ -95,89 +92,6 @@ class Config:
     """torch threads of the learner."""
     out: Path = Path("runs/rl")
     """Output folder: train.csv, eval.csv, result.json, rl.log, tb/ (TensorBoard)."""
-
-
-class Evaluation(BaseCallback):
-    """Every `every` steps: deterministic episodes on local envs; logs their final true goal distance."""
-
-    def __init__(
-        self, config: Config, writer: Any, versions: Any, flush: Callable[[], None] = lambda: None
-    ) -> None:
-        super().__init__()
-        self.every, self.writer, self.versions, self.flush = config.eval_every, writer, versions, flush
-        self.envs = make_vec_env(config.env, config.task, 64, config.eval_episodes, render=False)
-        self.seed = config.seed + 10_000
-        self.next_at = self.every
-        self.results: list[dict[str, float | None]] = []
-
-    def evaluate(self) -> dict[str, float | None]:
-        self.envs.seed(self.seed)
-        obs = self.envs.reset()
-        final = np.full(self.envs.num_envs, np.nan)
-        distractor = np.full(self.envs.num_envs, np.nan)
-        while np.isnan(final).any():
-            actions, _ = self.model.predict(obs, deterministic=True)  # type: ignore[arg-type]
-            obs, _, dones, infos = self.envs.step(actions)
-            for i in np.flatnonzero(dones):
-                if np.isnan(final[i]):
-                    final[i] = infos[i]["goal_distance"]
-                    distractor[i] = infos[i].get(DISTRACTOR, np.nan)
-        row = {
-            "timesteps": float(self.num_timesteps),
-            "final_goal_distance": float(final.mean()),
-            "final_goal_distance_std": float(final.std()),
-            # How far the policy moved what it should have left alone (pusher); None without a distractor.
-            f"final_{DISTRACTOR}": None if np.isnan(distractor).all() else float(np.nanmean(distractor)),
-            "model_version": float(self.versions() or 0),
-        }
-        self.results.append(row)
-        self.writer.writerow(row)
-        self.flush()
-        self.logger.record("eval/final_goal_distance", row["final_goal_distance"])
-        log.info(
-            "eval at %d steps: final goal distance %.4f m", self.num_timesteps, row["final_goal_distance"]
-        )
-        return row
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self.next_at:
-            self.next_at += self.every
-            self.evaluate()
-        return True
-
-
-class EpisodeLog(BaseCallback):
-    """Every finished training episode: its final true goal distance, return and model version."""
-
-    def __init__(self, writer: Any, flush: Callable[[], None] = lambda: None) -> None:
-        super().__init__()
-        self.writer, self.flush = writer, flush
-        self.returns: np.ndarray | None = None
-        self.episodes = 0
-
-    def _on_step(self) -> bool:
-        rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
-        if self.returns is None:
-            self.returns = np.zeros(len(rewards))
-        self.returns += rewards
-        for i in np.flatnonzero(dones):
-            info = infos[i]
-            self.writer.writerow(
-                {
-                    "timesteps": self.num_timesteps,
-                    "env": int(i),
-                    "final_goal_distance": info["goal_distance"],
-                    "return": float(self.returns[i]),
-                    "env_return_last": info.get("env_reward", float("nan")),
-                    "model_version": info.get("model_version", 0),
-                }
-            )
-            self.logger.record("train/final_goal_distance", info["goal_distance"])
-            self.returns[i] = 0.0
-            self.episodes += 1
-        if dones.any():
-            self.flush()
-        return True
 
 
 def reward_client(config: Config, session: Any = None) -> Any:
@@ -217,6 +131,7 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
             else zenoh_workers(session, config.worker_keys)
         )
         venv = WorkerVecEnv(links)
+        check_workers(config, venv)
         venv.pin(pinned)
         if config.reward != "env" and config.reward_transform == "neg-distance":
             # The workers send the paper's reward and the distance; the learner picks.
@@ -235,6 +150,35 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
         transform=config.reward_transform,
     )
     return wrapper, wrapper
+
+
+def check_workers(config: Config, venv: WorkerVecEnv) -> None:
+    """Refuse workers that run another env, task, model or reward source than the learner's flags."""
+    from clients.envs import env_id
+
+    want = {
+        "env": env_id(config.env),
+        "task": config.task,
+        "reward": "env" if config.reward == "env" else "service",
+    }
+    for link in venv.links:
+        spec = link.spec
+        if "env" not in spec:
+            continue  # a worker older than these fields
+        have = {
+            "env": env_id(spec["env"]),
+            "task": spec["task"],
+            "reward": spec.get("reward", want["reward"]),
+        }
+        if config.model is not None and spec.get("model") not in (None, config.model):
+            have["model"], want["model"] = spec["model"], config.model
+        wrong = [k for k in have if have[k] != want[k]]
+        if wrong:
+            flag = "--" + wrong[0]
+            raise ValueError(
+                f"{flag}: sim worker {getattr(link, 'key', 'local')} runs "
+                f"{', '.join(f'{k} {have[k]!r}' for k in wrong)}, this learner {', '.join(f'{k} {want[k]!r}' for k in wrong)}"
+            )
 
 
 def check_config(config: Config) -> None:
@@ -309,7 +253,10 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
             log_ = getattr(venv, "version_log", None)
             return log_[-1] if log_ else None
 
-        evaluation = Evaluation(config, eval_writer, version, eval_file.flush)
+        evaluation = Evaluation(
+            config.eval_every, config.env, config.task, config.eval_episodes, config.seed,
+            eval_writer, version, eval_file.flush,
+        )  # fmt: skip
         relabeler = ReplayRelabeler(wrapper) if (wrapper is not None and config.follow_active) else None
         extra = [relabeler] if relabeler is not None else []
         model = SAC(

@@ -148,7 +148,13 @@ class SimWorker:
         return RewardClient(config.reward, config.model, retry=retry)
 
     def spec(self) -> dict[str, Any]:
+        # What a learner checks against its own flags: a worker on another task or model would
+        # train a policy on one goal while the learner evaluates it on another.
         return {
+            "env": self.config.env,
+            "task": self.config.task,
+            "model": self.config.model,
+            "reward": "env" if self.config.reward == "env" else "service",
             "n_envs": self.venv.num_envs,
             "observation_space": _space(self.venv.observation_space),
             "action_space": _space(self.venv.action_space),

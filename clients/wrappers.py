@@ -207,6 +207,7 @@ class ServiceRewardVecEnv(VecEnvWrapper):
         obs = self.venv.reset()
         for info in self.venv.reset_infos:
             info.pop(IMAGE_KEY, None)
+        self.reset_infos = self.venv.reset_infos  # VecEnvWrapper keeps a list of its own, never filled
         return obs
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -244,7 +245,9 @@ class NegDistanceVecEnv(VecEnvWrapper):
     """
 
     def reset(self) -> VecEnvObs:
-        return self.venv.reset()
+        obs = self.venv.reset()
+        self.reset_infos = self.venv.reset_infos
+        return obs
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
@@ -266,6 +269,7 @@ class EnvRewardVecEnv(VecEnvWrapper):
         obs = self.venv.reset()
         for info in self.venv.reset_infos:
             info.pop(IMAGE_KEY, None)
+        self.reset_infos = self.venv.reset_infos  # VecEnvWrapper keeps a list of its own, never filled
         return obs
 
     def step_wait(self) -> VecEnvStepReturn:

@@ -43,7 +43,8 @@ class DemoConfig:
     transport: Literal["zenoh", "http"] = "zenoh"
     """How SAC runs get their rewards from the service."""
     # Not the paper's -exp(distance): DPN's distances on reacher frames are ~8-13, so -exp gives rewards
-    # of -3e3..-6e5 a step and SAC learns nothing (dpn 0.18 m vs 0.035 m with -distance, oracle 0.02 m).
+    # of -3e3..-6e5 a step and SAC learns nothing (dpn 0.18 m, no better than pixel's 0.17 m; with
+    # -distance dpn reaches 0.005-0.013 m, the oracle 0.02 m: README.md).
     reward_transform: Literal["paper", "neg-distance"] = "neg-distance"
     """SAC's reward from the service's reply: 'paper' (-exp(distance)) or 'neg-distance' (-distance)."""
     jobs: int = 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Iterator
 from typing import Any
@@ -12,6 +13,7 @@ import zenoh
 from client_helpers import Service
 from service_helpers import MODEL, free_port
 
+from clients import sac
 from clients.envs import make_vec_env, register_goal
 from clients.http_client import RewardClient
 from clients.sim_worker import Config, SimWorker, serve_zenoh
@@ -25,6 +27,8 @@ SEED, STEPS, TASK = 7, 53, 3  # past the 50-step time limit: one autoreset per e
 def rollout(venv: Any, steps: int = STEPS) -> dict[str, np.ndarray]:
     venv.seed(SEED)
     obs = [venv.reset()]
+    # Reset infos travel too (a worker's come back from K/reset): the true distance at the start.
+    reset_distances = [info["goal_distance"] for info in venv.reset_infos]
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, venv.num_envs, 2)).astype(np.float32)
     rewards, dones, distances, versions, terminal, latent = [], [], [], [], [], []
     for a in actions:
@@ -44,6 +48,7 @@ def rollout(venv: Any, steps: int = STEPS) -> dict[str, np.ndarray]:
         "versions": np.array(versions),
         "terminal": np.array(terminal),
         "dpn_distance": np.array(latent),
+        "reset_distances": np.array(reset_distances),
     }
 
 
@@ -120,6 +125,17 @@ def test_zenoh_workers_match_local_envs(
         got = rollout(venv)
         assert_same(got, local)
         assert venv.version_log == [2] * STEPS
+        # A learner whose flags disagree with what the workers run is refused, naming the flag.
+        learner = sac.Config(env="reacher", task=TASK, model=MODEL, reward="zenoh", workers="zenoh")
+        sac.check_workers(learner, venv)
+        with pytest.raises(
+            ValueError, match=r"--task: sim worker test/sim/0 runs task 3, this learner task 0"
+        ):
+            sac.check_workers(dataclasses.replace(learner, task=0), venv)
+        with pytest.raises(ValueError, match=r"--model: .* model 'other'"):
+            sac.check_workers(dataclasses.replace(learner, model="other"), venv)
+        with pytest.raises(ValueError, match=r"--reward: .* reward 'service', this learner reward 'env'"):
+            sac.check_workers(dataclasses.replace(learner, reward="env"), venv)
         with pytest.raises(WorkerError, match=r"actions must be \[2, 2\]"):
             venv.links[0].send("step", (np.zeros((3, 2), np.float32),))
             venv.links[0].receive()
