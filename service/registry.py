@@ -126,7 +126,20 @@ class Registry:
         return [s.active for s in self._states.values() if s.active is not None]
 
     def resolve(self, name: str | None, version: int | None) -> ServedVersion:
-        """The version a request runs on: the active one of `name`, or a pinned loaded one."""
+        """The version a request runs on: the active one of `name`, or a pinned one (loaded if need be)."""
+        state, served = self._resolve(name, version)
+        if served is None:
+            assert version is not None
+            served = self._load_pinned(state, version)
+            served.last_pinned = time.monotonic()
+        return served
+
+    def resolve_loaded(self, name: str | None, version: int | None) -> ServedVersion | None:
+        """`resolve` without loading: None where a pinned version must be loaded first (slow: callers
+        on an event loop then call `resolve` in a thread). One read, so no unload can slip between."""
+        return self._resolve(name, version)[1]
+
+    def _resolve(self, name: str | None, version: int | None) -> tuple[ModelState, ServedVersion | None]:
         name = name or self.default_name()
         if name is None:
             raise ServiceError(503, "no model is served yet: the repository has no model")
@@ -137,17 +150,11 @@ class Registry:
             active = state.active
             if active is None:
                 raise ServiceError(503, f"model {name!r} has no active version yet")
-            return active
+            return state, active
         served = state.loaded.get(version)
-        if served is None:
-            served = self._load_pinned(state, version)
-        served.last_pinned = time.monotonic()
-        return served
-
-    def needs_load(self, name: str | None, version: int | None) -> bool:
-        """Whether `resolve(name, version)` may load a version (slow: callers on an event loop use a thread)."""
-        state = self._states.get(name or self.default_name() or "")
-        return version is not None and state is not None and version not in state.loaded
+        if served is not None:
+            served.last_pinned = time.monotonic()
+        return state, served
 
     def _load_pinned(self, state: ModelState, version: int) -> ServedVersion:
         """Load a pinned version that is present but not loaded, into a free or idle slot."""

@@ -60,9 +60,10 @@ AdminDep = Depends(require_admin)
 
 async def resolve(service: Service, model: str | None, version: int | None) -> ServedVersion:
     """The version a request runs on; a pinned version that must be loaded first is loaded off the loop."""
-    if service.registry.needs_load(model, version):
+    served = service.registry.resolve_loaded(model, version)
+    if served is None:
         return await to_thread.run_sync(service.registry.resolve, model, version)
-    return service.registry.resolve(model, version)
+    return served
 
 
 def body_kind(request: Request) -> str:
