@@ -68,6 +68,7 @@ from serve_report import (
 
 from metric.checkpoint import load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
+from metric.malloc import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,6 +91,8 @@ class Config:
     """Let the server's Zenoh workers run idle-batcher passes themselves (`--no-inline`: the old path)."""
     threads: int = 1
     """torch intra-op threads, the same for the ceiling and every server."""
+    keep_freed_memory: bool = True
+    """glibc malloc reuse (metric/malloc.py) in this process, the servers and the peer alike."""
     clients: int = 16
     """Concurrent single-image clients in the batching rows."""
     max_delay_ms: float = 2.0
@@ -146,6 +149,7 @@ def dpn_serve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterat
         "--max-batch", str(max_batch), "--max-delay-ms", str(cfg.max_delay_ms),
         "--torch-threads", str(cfg.threads), "--poll-interval-s", "0",
         "--inline-forward" if cfg.inline else "--no-inline-forward",
+        "--keep-freed-memory" if cfg.keep_freed_memory else "--no-keep-freed-memory",
     ]  # fmt: skip
     with subprocess_server(args, f"http://127.0.0.1:{port}/readyz", {}):
         session = zenoh.open(
@@ -167,6 +171,7 @@ def litserve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterato
     args = [
         sys.executable, str(ROOT / "bench" / "serve_litserve.py"), str(version_path(repo, "bench", 1)),
         str(port), precision, str(cfg.threads), str(max_batch),
+        "keep-freed" if cfg.keep_freed_memory else "glibc-default",
     ]  # fmt: skip
     with subprocess_server(args, f"http://127.0.0.1:{port}/health", {"PYTHONPATH": str(ROOT)}):
         yield port
@@ -282,6 +287,8 @@ def path_rows(
 
 def run(cfg: Config) -> dict[str, Any]:
     torch.set_num_threads(cfg.threads)
+    if cfg.keep_freed_memory:
+        keep_freed_memory()
     info = machine()
     print(f"load average at start: {info['load_avg_at_start']}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:

@@ -19,18 +19,21 @@ import numpy as np
 import torch
 
 from metric.checkpoint import load_version
+from metric.malloc import keep_freed_memory
 from metric.wire import decode_npy, decode_png_batch
 
 
 class EncoderAPI(ls.LitAPI):
     """Embeds uint8 [N, H, W, 3] images with one version from the model repository."""
 
-    def __init__(self, path: Path, precision: str, threads: int, max_batch: int) -> None:
+    def __init__(self, path: Path, precision: str, threads: int, max_batch: int, keep_freed: bool) -> None:
         super().__init__(max_batch_size=max_batch, batch_timeout=0.002 if max_batch > 1 else 0.0)
-        self.path, self.bf16, self.threads = path, precision == "bf16", threads
+        self.path, self.bf16, self.threads, self.keep_freed = path, precision == "bf16", threads, keep_freed
 
     def setup(self, device: str) -> None:
         torch.set_num_threads(self.threads)
+        if self.keep_freed:  # the same malloc settings as our service: the peer gets every advantage we have
+            keep_freed_memory()
         self.encoder = load_version(self.path).encoder
 
     def decode_request(self, request):  # LitServe reads an annotation here as the body type: none
@@ -56,16 +59,17 @@ class EncoderAPI(ls.LitAPI):
 
 
 def main(argv: list[str]) -> int:
-    path, port, precision, threads, max_batch = (
+    path, port, precision, threads, max_batch, keep_freed = (
         Path(argv[0]),
         int(argv[1]),
         argv[2],
         int(argv[3]),
         int(argv[4]),
+        argv[5] == "keep-freed",
     )
     torch.set_num_threads(threads)
     server = ls.LitServer(
-        EncoderAPI(path, precision, threads, max_batch), accelerator="cpu", workers_per_device=1
+        EncoderAPI(path, precision, threads, max_batch, keep_freed), accelerator="cpu", workers_per_device=1
     )
     server.run(
         host="127.0.0.1", port=port, num_api_servers=1, generate_client_file=False, log_level="warning"

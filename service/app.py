@@ -11,6 +11,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from metric.malloc import keep_freed_memory
 from metric.wire import WireError
 from service.api import embed, goals, health, models, reward
 from service.api.deps import Service, error_message
@@ -44,6 +45,8 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.torch_threads:
             torch.set_num_threads(settings.torch_threads)
+        if settings.keep_freed_memory:
+            keep_freed_memory()
         batcher.start()
         service.registry.start()
         zenoh_server = None

@@ -82,6 +82,8 @@ class Settings(BaseSettings):
     """A Zenoh worker runs the pass itself when the batcher is idle and its query is the only one (saves two hand-offs)."""
     torch_threads: int = Field(default=0, ge=0)
     """torch intra-op threads (0: torch's default)."""
+    keep_freed_memory: bool = True
+    """glibc: reuse freed activation memory instead of returning it to the kernel (metric/malloc.py)."""
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     """Log level of the service and uvicorn."""
 
