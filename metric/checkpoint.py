@@ -99,6 +99,16 @@ def list_versions(repo: Path, name: str) -> list[int]:
     )
 
 
+def files_signature(folder: Path) -> tuple[tuple[str, int, int], ...]:
+    """(name, size, mtime_ns) of the files in a version folder: changes when any is rewritten; ()
+    if it cannot be read."""
+    try:
+        stats = [(p.name, p.stat()) for p in Path(folder).iterdir() if p.is_file()]
+    except OSError:
+        return ()
+    return tuple(sorted((name, st.st_size, st.st_mtime_ns) for name, st in stats))
+
+
 def version_path(repo: Path, name: str, version: int) -> Path:
     return Path(repo) / name / str(version)
 

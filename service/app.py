@@ -33,6 +33,7 @@ def build_service(settings: Settings) -> tuple[Service, Batcher]:
     metrics.goals.set(len(goal_store))
     registry = Registry(settings, goal_store, metrics)
     batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics, settings.max_queue_images)
+    registry.on_model_thread = batcher.run
     inference = Inference(registry, batcher, goal_store, settings.max_batch)
     return Service(settings, metrics, goal_store, registry, inference), batcher
 

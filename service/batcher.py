@@ -25,8 +25,9 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future
-from typing import NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -36,12 +37,21 @@ from service.registry import ServedVersion
 
 log = logging.getLogger("dpn.service")
 
+T = TypeVar("T")
+
 
 class Block(NamedTuple):
     served: ServedVersion
     images: np.ndarray  # uint8 [n, S, S, 3]
     future: Future[np.ndarray]
     submitted: float  # time.perf_counter() at submit
+
+
+class Call(NamedTuple):
+    """Other model work for the worker thread (a version's warm-up and checks), between passes."""
+
+    fn: Callable[[], Any]
+    future: Future[Any]
 
 
 class Batcher:
@@ -54,8 +64,8 @@ class Batcher:
         self.max_delay = max_delay_ms / 1000.0
         self.metrics = metrics
         self.max_queue_images = max_queue_images
-        self._queue: queue.Queue[Block | None] = queue.Queue()
-        self._carry: Block | None = None
+        self._queue: queue.Queue[Block | Call | None] = queue.Queue()
+        self._carry: Block | Call | None = None
         self._queued = 0  # images submitted and not yet taken into a pass
         self._queued_lock = threading.Lock()
         self._model_lock = threading.Lock()  # held by every forward pass: passes never overlap
@@ -70,6 +80,13 @@ class Batcher:
     def stop(self) -> None:
         self._queue.put(None)
         self._thread.join(timeout=30)
+        while True:  # whatever was queued behind the stop gets an answer, not a wait forever
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item is not None:
+                item.future.set_exception(RuntimeError("the batcher stopped"))
 
     def submit(self, served: ServedVersion, images: np.ndarray, inline: bool = False) -> Future[np.ndarray]:
         """Queue `images` for `served`; the future resolves to their float32 embeddings [n, D].
@@ -105,15 +122,30 @@ class Batcher:
         self._queue.put(block)
         return future
 
+    def run(self, fn: Callable[[], T]) -> T:
+        """Run `fn` on the worker thread between passes and return its result (blocking).
+
+        Model work outside the passes (a version's warm-up, bf16 check and goal embeddings) goes
+        here so that one thread runs every forward: OpenMP gives each thread that starts a parallel
+        region a team of its own, and once there are more team threads than cores libgomp stops
+        spinning between regions, so every region waits for its workers to wake (docs/benchmarks.md,
+        "One model thread"). Runs `fn` in place where there is no worker to hand it to.
+        """
+        if threading.current_thread() is self._thread or not self._thread.is_alive():
+            return fn()
+        future: Future[T] = Future()
+        self._queue.put(Call(fn, future))
+        return future.result()
+
     def _taken(self, block: Block) -> None:
         with self._queued_lock:
             self._queued -= len(block.images)
 
-    def _gather(self) -> list[Block] | None:
+    def _gather(self) -> list[Block] | Call | None:
         first = self._carry if self._carry is not None else self._queue.get()
         self._carry = None
-        if first is None:
-            return None
+        if first is None or isinstance(first, Call):
+            return first
         blocks, total = [first], len(first.images)
         wait = self._last_shared or not self._queue.empty()
         deadline = time.monotonic() + (self.max_delay if wait else 0.0)
@@ -126,7 +158,7 @@ class Batcher:
             if block is None:
                 self._queue.put(None)  # finish this batch, then stop
                 break
-            if total + len(block.images) > self.max_batch:
+            if isinstance(block, Call) or total + len(block.images) > self.max_batch:
                 self._carry = block  # it starts the next batch
                 break
             blocks.append(block)
@@ -135,6 +167,9 @@ class Batcher:
 
     def _run(self) -> None:
         while (blocks := self._gather()) is not None:
+            if isinstance(blocks, Call):
+                self._call(blocks)
+                continue
             self._last_shared = len(blocks) > 1
             groups: dict[int, list[Block]] = {}
             for block in blocks:
@@ -145,6 +180,17 @@ class Batcher:
                 finally:
                     for block in group:
                         self._taken(block)
+
+    def _call(self, call: Call) -> None:
+        if not call.future.set_running_or_notify_cancel():
+            return
+        try:
+            with self._model_lock:
+                result = call.fn()
+        except BaseException as exc:  # the caller gets it; the worker goes on
+            call.future.set_exception(exc)
+        else:
+            call.future.set_result(result)
 
     def _forward(self, group: list[Block]) -> None:
         with self._model_lock:

@@ -19,12 +19,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from metric.checkpoint import (
     CheckpointError,
+    files_signature,
     list_models,
     list_versions,
     load_version,
@@ -55,15 +56,6 @@ class ModelState:
     """Each refused version's files (name, size, mtime) when refused: a change means look again."""
 
 
-def files_signature(folder: Path) -> tuple[tuple[str, int, int], ...]:
-    """(name, size, mtime_ns) of the files in a version folder; () if it cannot be read."""
-    try:
-        stats = [(p.name, p.stat()) for p in folder.iterdir() if p.is_file()]
-    except OSError:
-        return ()
-    return tuple(sorted((name, st.st_size, st.st_mtime_ns) for name, st in stats))
-
-
 class Registry:
     """Model states by name, the poller, and the one lock that serialises loads and switches."""
 
@@ -78,6 +70,9 @@ class Registry:
         self._thread: threading.Thread | None = None
         self.started = threading.Event()  # set once the first scan of the repository is done
         self._recorded = goals.recorded_active()  # what was active before a restart
+        # Where a version's warm-up and checks run: the batcher's thread once the app wires it
+        # (Batcher.run: one thread for every forward pass), else the caller's.
+        self.on_model_thread: Callable[[Callable[[], int]], int] = lambda fn: fn()
 
     # ------------------------------------------------------------ lifecycle
 
@@ -342,11 +337,7 @@ class Registry:
         try:
             loaded = load_version(path, self.device)
             served = ServedVersion(state.name, version, loaded.encoder, loaded.manifest, self.device)
-            served.warm_up(self.settings.max_batch)
-            if self.settings.precision == "bf16":
-                goals = [g.image for g in self.goals.all()[:16]]
-                served.try_bf16(goals, self.settings.bf16_tolerance)
-            count = served.embed_goals(self.goals.all(), self.settings.max_batch)
+            count = self.on_model_thread(lambda: self._verify(served))
         except CheckpointError as exc:
             self._refuse(state, version, str(exc))
             return None
@@ -364,6 +355,13 @@ class Registry:
             count,
         )
         return served
+
+    def _verify(self, served: ServedVersion) -> int:
+        """Warm up, choose the precision and embed the goals; returns how many goals it embedded."""
+        served.warm_up(self.settings.max_batch)
+        if self.settings.precision == "bf16":
+            served.try_bf16([g.image for g in self.goals.all()[:16]], self.settings.bf16_tolerance)
+        return served.embed_goals(self.goals.all(), self.settings.max_batch)
 
     def _refuse(self, state: ModelState, version: int, reason: str) -> None:
         state.refused[version] = reason

@@ -79,7 +79,7 @@ class Settings(BaseSettings):
     zenoh_workers: int = Field(default=8, ge=1)
     """Threads answering Zenoh queries (each waits on the batcher, so several share a batch)."""
     inline_forward: bool = True
-    """A Zenoh worker runs the pass itself when the batcher is idle and its query is the only one (saves two hand-offs)."""
+    """A Zenoh worker runs the pass itself when the batcher is idle and its query is the only one (saves two hand-offs; with one torch thread only)."""
     torch_threads: int = Field(default=0, ge=0)
     """torch intra-op threads (0: torch's default)."""
     keep_freed_memory: bool = True

@@ -21,6 +21,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
+import torch
 import zenoh
 
 from metric.wire import (
@@ -79,6 +80,9 @@ class ZenohServer:
         self._declared: list[Any] = []
         self._pending = 0  # queries handed to the pool and not yet answered
         self._pending_lock = threading.Lock()
+        # With more than one torch thread an inline pass would start an OpenMP team in a Zenoh
+        # worker, and teams beyond the batcher's make every pass slower (Batcher.run says why).
+        self._inline_forward = settings.inline_forward and torch.get_num_threads() == 1
 
     def start(self) -> None:
         config = zenoh_config(
@@ -173,13 +177,14 @@ class ZenohServer:
             self.metrics.latency.labels("zenoh", name).observe(time.perf_counter() - arrived)
 
     def _inline(self) -> bool:
-        """Run this query's pass in its worker: only for a lone query (this one is the only one pending).
+        """Run this query's pass in its worker: only for a lone query (this one is the only one pending),
+        and only with one torch thread (see __init__).
 
         With others in flight, an inline pass of one image runs while they queue, and the passes
         alternate one image, then the rest: 16 concurrent clients got batches of 5 on average instead
         of 7.5 without inline passes (docs/benchmarks.md).
         """
-        return self.settings.inline_forward and self._pending <= 1
+        return self._inline_forward and self._pending <= 1
 
     @staticmethod
     def _reply_err(
