@@ -48,6 +48,7 @@ from clients.http_client import RewardClient
 from clients.wrappers import IMAGE_KEY, ServiceRewardVecEnv
 from metric.checkpoint import load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
+from metric.malloc import keep_freed_memory
 from metric.reward import distance, reward_from_distance
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -223,6 +224,7 @@ def machine() -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     cfg = tyro.cli(Config, args=argv, prog="bench/rl.py")
     torch.set_num_threads(cfg.threads)
+    keep_freed_memory()  # what `dpn serve` does by default: the in-process row gets it too
     info = machine()
     started = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
