@@ -112,8 +112,6 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
     oracle = config.reward == "env"
     pinned = None if (oracle or config.follow_active) else (config.version or client.active_version())
     if config.workers != "none":
-        if config.follow_active:
-            raise ValueError("--follow-active relabels from frames kept in the learner: use --workers none")
         worker = WorkerConfig(
             env=config.env,
             task=config.task,
@@ -131,7 +129,11 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
             else zenoh_workers(session, config.worker_keys)
         )
         venv = WorkerVecEnv(links)
-        check_workers(config, venv)
+        try:
+            check_workers(config, venv)
+        except SetupError:
+            venv.close()  # the workers exit on close
+            raise
         venv.pin(pinned)
         if config.reward != "env" and config.reward_transform == "neg-distance":
             # The workers send the paper's reward and the distance; the learner picks.
@@ -150,6 +152,10 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
         transform=config.reward_transform,
     )
     return wrapper, wrapper
+
+
+class SetupError(ValueError):
+    """Settings that do not fit together, or with the workers found: one line, exit code 2."""
 
 
 def check_workers(config: Config, venv: WorkerVecEnv) -> None:
@@ -175,7 +181,7 @@ def check_workers(config: Config, venv: WorkerVecEnv) -> None:
         wrong = [k for k in have if have[k] != want[k]]
         if wrong:
             flag = "--" + wrong[0]
-            raise ValueError(
+            raise SetupError(
                 f"{flag}: sim worker {getattr(link, 'key', 'local')} runs "
                 f"{', '.join(f'{k} {have[k]!r}' for k in wrong)}, this learner {', '.join(f'{k} {want[k]!r}' for k in wrong)}"
             )
@@ -204,6 +210,8 @@ def check_config(config: Config) -> None:
     if (config.reward == "zenoh" or config.workers == "zenoh") and not config.zenoh_connect:
         # Scouting is off in our Zenoh configs: without an endpoint nothing would ever answer.
         raise ValueError("--zenoh-connect: required with --reward zenoh or --workers zenoh")
+    if config.follow_active and config.workers != "none":
+        raise ValueError("--follow-active relabels from frames kept in the learner: use --workers none")
     if config.version is not None and config.follow_active:
         raise ValueError("--version: pins one version; --follow-active follows the active one: pick one")
 
@@ -323,7 +331,8 @@ def main(argv: list[str]) -> int:
     )
     try:
         result = train(config)
-    except (ClientError, WorkerError, ValueError) as exc:  # the service or a worker said no, or is down
+    except (ClientError, WorkerError, SetupError) as exc:  # the service or a worker said no, or is down
+        log.error("%s: %s", type(exc).__name__, exc)  # rl.log keeps it too
         print(f"dpn rl: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
     print(

@@ -9,8 +9,10 @@ Loading verifies the hash, the architecture and the weights' shapes, and refuses
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -31,6 +33,8 @@ FORMAT_VERSION = 1
 WEIGHTS = "encoder.safetensors"
 MANIFEST = "manifest.json"
 LAST_SAVED = ".last-saved"  # in a model folder: the highest version number save_version gave out
+
+log = logging.getLogger("dpn.checkpoint")
 
 
 class CheckpointError(Exception):
@@ -152,13 +156,17 @@ def save_version(
             try:
                 # rename() refuses an existing target: two writers racing for one number both survive.
                 os.rename(staging, version_path(repo, name, version))
-                _record_saved(folder, version)
-                return manifest
+                break
             except OSError:
                 if not version_path(repo, name, version).exists():
                     raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    try:  # the version is out already: failing to note its number must not fail the save
+        _record_saved(folder, version)
+    except OSError as exc:
+        log.warning("%s: could not record version %d in %s (%s)", folder, version, LAST_SAVED, exc)
+    return manifest
 
 
 def _last_saved(folder: Path) -> int:
@@ -171,10 +179,13 @@ def _last_saved(folder: Path) -> int:
 
 
 def _record_saved(folder: Path, version: int) -> None:
-    if version > _last_saved(folder):
-        tmp = folder / f"{LAST_SAVED}.{uuid.uuid4().hex}"
-        tmp.write_text(f"{version}\n")
-        os.replace(tmp, folder / LAST_SAVED)
+    # Under a lock: two writers comparing and replacing at once could move the mark backwards.
+    with open(folder / f"{LAST_SAVED}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if version > _last_saved(folder):
+            tmp = folder / f"{LAST_SAVED}.{uuid.uuid4().hex}"
+            tmp.write_text(f"{version}\n")
+            os.replace(tmp, folder / LAST_SAVED)
 
 
 def read_manifest(path: Path) -> Manifest:

@@ -70,6 +70,7 @@ class Batcher:
         self._queued_lock = threading.Lock()
         self._model_lock = threading.Lock()  # held by every forward pass: passes never overlap
         self._last_shared = True  # the first burst is assumed concurrent
+        self._stopped = False
         self._thread = threading.Thread(target=self._run, name="dpn-batcher", daemon=True)
         self.passes = 0  # forward passes run (tests compare it with the number of requests)
         self.inline_passes = 0  # of which run in the caller's thread
@@ -78,14 +79,22 @@ class Batcher:
         self._thread.start()
 
     def stop(self) -> None:
+        with self._queued_lock:
+            self._stopped = True  # from here on submit and run refuse instead of queueing
         self._queue.put(None)
         self._thread.join(timeout=30)
-        while True:  # whatever was queued behind the stop gets an answer, not a wait forever
+        if self._thread.is_alive():
+            log.warning("the batcher's worker did not stop within 30 s")
+            return
+        # Whatever was queued behind the stop gets an answer, not a wait forever.
+        left: list[Block | Call | None] = [self._carry]
+        while True:
             try:
-                item = self._queue.get_nowait()
+                left.append(self._queue.get_nowait())
             except queue.Empty:
-                return
-            if item is not None:
+                break
+        for item in left:
+            if item is not None and item.future.set_running_or_notify_cancel():  # not cancelled
                 item.future.set_exception(RuntimeError("the batcher stopped"))
 
     def submit(self, served: ServedVersion, images: np.ndarray, inline: bool = False) -> Future[np.ndarray]:
@@ -95,7 +104,7 @@ class Batcher:
         back done. Only for threads that may block for a pass (never the event loop).
         """
         future: Future[np.ndarray] = Future()
-        if not self._thread.is_alive():
+        if self._stopped or not self._thread.is_alive():
             future.set_exception(RuntimeError("the batcher is not running"))
             return future
         n = len(images)
@@ -118,8 +127,11 @@ class Batcher:
                     f"overloaded: {self._queued} images are waiting (max_queue_images "
                     f"{self.max_queue_images}); retry later",
                 )
+            if self._stopped:  # stop() came between the check above and here
+                future.set_exception(RuntimeError("the batcher is not running"))
+                return future
             self._queued += n
-        self._queue.put(block)
+            self._queue.put(block)
         return future
 
     def run(self, fn: Callable[[], T]) -> T:
@@ -134,7 +146,10 @@ class Batcher:
         if threading.current_thread() is self._thread or not self._thread.is_alive():
             return fn()
         future: Future[T] = Future()
-        self._queue.put(Call(fn, future))
+        with self._queued_lock:
+            if self._stopped:
+                raise RuntimeError("the batcher stopped")
+            self._queue.put(Call(fn, future))
         return future.result()
 
     def _taken(self, block: Block) -> None:

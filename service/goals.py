@@ -18,6 +18,7 @@ import re
 import sqlite3
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -77,20 +78,57 @@ class GoalStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(SCHEMA)
         self._db.execute(REVISION_SCHEMA)
+        # Files from before the counter: it starts at their highest revision.
+        self._db.execute(
+            "INSERT OR IGNORE INTO goal_revision SELECT 0, COALESCE(MAX(revision), 0) FROM goals"
+        )
         self._db.execute(ACTIVE_SCHEMA)
         self._goals: dict[str, Goal] = {}
         self._data_version = -1  # never a real one: the first _sync reads the table
+        self._counter = -1
         with self._lock:
             self._sync()
 
     def _sync(self) -> None:
-        """Read the table again if another connection (a replica) committed since the last look."""
+        """Read the goals again if another connection (a replica) changed them since the last look.
+
+        `data_version` moves on any commit by another connection (a replica recording its active
+        version too), so the goals are read again only when the change counter moved as well."""
         (data_version,) = self._db.execute("PRAGMA data_version").fetchone()
         if data_version == self._data_version:
             return
         self._data_version = data_version
-        rows = self._db.execute("SELECT goal_id, height, width, pixels, revision, updated_at FROM goals")
-        self._goals = {goal.goal_id: goal for goal in map(self._row_to_goal, rows)}
+        counter = self._counter_now()
+        if counter != self._counter:
+            rows = self._db.execute("SELECT goal_id, height, width, pixels, revision, updated_at FROM goals")
+            self._goals = {goal.goal_id: goal for goal in map(self._row_to_goal, rows)}
+            self._counter = counter
+
+    def _counter_now(self) -> int:
+        (last,) = self._db.execute("SELECT last FROM goal_revision").fetchone()
+        return int(last)
+
+    def _write(self, change: Callable[[int], bool]) -> int | None:
+        """Run `change(revision)` in one IMMEDIATE transaction (the write lock first, so replicas
+        never hand out one revision twice) and, if it changed anything, move the change counter to
+        that revision; returns it, or None. Every put and delete moves the counter, and every put's
+        revision is its value: never reused, even for an id put again after a delete."""
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            before = self._counter_now()
+            changed = change(before + 1)
+            if changed:
+                self._db.execute("UPDATE goal_revision SET last = ?", (before + 1,))
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        if before != self._counter:  # another replica wrote since our last look: read it all
+            self._data_version = -1
+            self._sync()
+        elif changed:
+            self._counter = before + 1
+        return before + 1 if changed else None
 
     def get(self, goal_id: str) -> Goal | None:
         with self._lock:
@@ -118,44 +156,29 @@ class GoalStore:
             raise ValueError(f"a goal image must be uint8 [H, W, 3], got {image.dtype} {list(image.shape)}")
         image = np.ascontiguousarray(image).copy()
         image.setflags(write=False)
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         with self._lock:
-            # IMMEDIATE takes the write lock first, so two replicas never hand out the same revision.
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                # A counter row, not MAX(revision): after a delete, an id put again must not get a
-                # revision that some replica still has an embedding cached under.
-                self._db.execute(
-                    "INSERT OR IGNORE INTO goal_revision SELECT 0, COALESCE(MAX(revision), 0) FROM goals"
-                )
-                self._db.execute("UPDATE goal_revision SET last = last + 1")
-                (revision,) = self._db.execute("SELECT last FROM goal_revision").fetchone()
-                stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+            goal: Goal | None = None
+
+            def insert(revision: int) -> bool:
+                nonlocal goal
                 goal = Goal(goal_id, image, revision, stamp)
-                self._db.execute(
-                    "INSERT OR REPLACE INTO goals VALUES (?, ?, ?, ?, ?, ?)",
-                    (
-                        goal_id,
-                        image.shape[0],
-                        image.shape[1],
-                        image.tobytes(),
-                        goal.revision,
-                        goal.updated_at,
-                    ),
-                )
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-            self._sync()  # other replicas' writes up to ours
+                row = (goal_id, image.shape[0], image.shape[1], image.tobytes(), goal.revision, stamp)
+                self._db.execute("INSERT OR REPLACE INTO goals VALUES (?, ?, ?, ?, ?, ?)", row)
+                return True
+
+            self._write(insert)
+            assert goal is not None
             self._goals[goal_id] = goal
         return goal
 
     def delete(self, goal_id: str) -> bool:
         with self._lock:
-            found = self._db.execute("DELETE FROM goals WHERE goal_id = ?", (goal_id,)).rowcount > 0
-            self._sync()
+            changed = self._write(
+                lambda _: self._db.execute("DELETE FROM goals WHERE goal_id = ?", (goal_id,)).rowcount > 0
+            )
             self._goals.pop(goal_id, None)
-        return found
+        return changed is not None
 
     def record_active(self, name: str, version: int, seen_max: int) -> None:
         with self._lock:

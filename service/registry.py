@@ -72,7 +72,7 @@ class Registry:
         self._recorded = goals.recorded_active()  # what was active before a restart
         # Where a version's warm-up and checks run: the batcher's thread once the app wires it
         # (Batcher.run: one thread for every forward pass), else the caller's.
-        self.on_model_thread: Callable[[Callable[[], int]], int] = lambda fn: fn()
+        self.on_model_thread: Callable[[Callable[[], Any]], Any] = lambda fn: fn()
 
     # ------------------------------------------------------------ lifecycle
 
@@ -126,7 +126,6 @@ class Registry:
         if served is None:
             assert version is not None
             served = self._load_pinned(state, version)
-            served.last_pinned = time.monotonic()
         return served
 
     def resolve_loaded(self, name: str | None, version: int | None) -> ServedVersion | None:
@@ -173,6 +172,7 @@ class Registry:
                 )
             if victim is not None:
                 del state.loaded[victim.version]
+            served.last_pinned = time.monotonic()  # under the lock: no concurrent pin may evict it first
             state.loaded[version] = served
             self.metrics.loaded_versions.labels(name).set(len(state.loaded))
             log.info(
@@ -334,15 +334,18 @@ class Registry:
     def _load(self, state: ModelState, version: int) -> ServedVersion | None:
         path = version_path(self.settings.repo, state.name, version)
         start = time.perf_counter()
+        # Before reading: files that change while they are read (a copy finishing) must differ
+        # from what a refusal records, so that the poller looks again.
+        files = files_signature(path)
         try:
             loaded = load_version(path, self.device)
             served = ServedVersion(state.name, version, loaded.encoder, loaded.manifest, self.device)
-            count = self.on_model_thread(lambda: self._verify(served))
+            count = self._verify(served)
         except CheckpointError as exc:
-            self._refuse(state, version, str(exc))
+            self._refuse(state, version, str(exc), files)
             return None
         except Exception as exc:  # an unservable version must never take the service down
-            self._refuse(state, version, f"{path}: {type(exc).__name__}: {exc}")
+            self._refuse(state, version, f"{path}: {type(exc).__name__}: {exc}", files)
             return None
         state.refused.pop(version, None)
         state.refused_files.pop(version, None)
@@ -357,15 +360,20 @@ class Registry:
         return served
 
     def _verify(self, served: ServedVersion) -> int:
-        """Warm up, choose the precision and embed the goals; returns how many goals it embedded."""
-        served.warm_up(self.settings.max_batch)
-        if self.settings.precision == "bf16":
-            served.try_bf16([g.image for g in self.goals.all()[:16]], self.settings.bf16_tolerance)
-        return served.embed_goals(self.goals.all(), self.settings.max_batch)
+        """Warm up, choose the precision and embed the goals; returns how many goals it embedded.
 
-    def _refuse(self, state: ModelState, version: int, reason: str) -> None:
+        Each step (and each chunk of goals) is its own turn on the model thread, so that request
+        passes go on in between instead of waiting for a whole load."""
+        run, max_batch = self.on_model_thread, self.settings.max_batch
+        run(lambda: served.warm_up(max_batch))
+        if self.settings.precision == "bf16":
+            goals = [g.image for g in self.goals.all()[:16]]
+            run(lambda: served.try_bf16(goals, self.settings.bf16_tolerance))
+        return served.embed_goals(self.goals.all(), max_batch, run)
+
+    def _refuse(self, state: ModelState, version: int, reason: str, files: tuple[Any, ...] = ()) -> None:
         state.refused[version] = reason
-        state.refused_files[version] = files_signature(version_path(self.settings.repo, state.name, version))
+        state.refused_files[version] = files
         self.metrics.refused.labels(state.name).inc()
         log.warning("refused %s version %d: %s", state.name, version, reason)
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
+from functools import partial
+from typing import Any
 
 import numpy as np
 import torch
@@ -97,12 +100,15 @@ class ServedVersion:
     def forget_goal(self, goal_id: str) -> None:
         self._goal_cache.pop(goal_id, None)
 
-    def embed_goals(self, goals: list[Goal], chunk: int) -> int:
-        """Embed every goal of this version's image size, `chunk` at a time; returns how many."""
+    def embed_goals(
+        self, goals: list[Goal], chunk: int, run: Callable[[Callable[[], Any]], Any] = lambda fn: fn()
+    ) -> int:
+        """Embed every goal of this version's image size, `chunk` at a time (each pass through
+        `run`: the registry hands it the model thread); returns how many."""
         fitting = [g for g in goals if g.image.shape[:2] == (self.image_size, self.image_size)]
         for start in range(0, len(fitting), chunk):
             part = fitting[start : start + chunk]
-            embeddings = self.forward(np.stack([g.image for g in part]))
+            embeddings = run(partial(self.forward, np.stack([g.image for g in part])))
             for goal, embedding in zip(part, embeddings, strict=True):
                 self.cache_goal(goal, embedding)
         return len(fitting)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import numpy as np
 from service_helpers import TOKEN, images, make_repo, pngs, running, settings_for
 
 from metric.wire import decode_png, encode_png
-from service.goals import GoalStore
+from service.goals import SCHEMA, GoalStore
 
 
 def test_goals_survive_a_restart(tmp_path: Path) -> None:
@@ -73,6 +74,20 @@ def test_replicas_sharing_the_file_see_each_others_puts_replaces_and_deletes(tmp
     finally:
         a.close()
         b.close()
+
+
+def test_a_goals_file_from_before_the_revision_counter_keeps_its_revisions_growing(tmp_path: Path) -> None:
+    path = tmp_path / "old.sqlite"
+    with sqlite3.connect(path) as db:  # the schema as it was, with a goal at revision 5
+        db.execute(SCHEMA)
+        image = images(1)[0]
+        db.execute("INSERT INTO goals VALUES ('g', 32, 32, ?, 5, 'then')", (image.tobytes(),))
+    store = GoalStore(path)
+    try:
+        assert store.get("g").revision == 5  # type: ignore[union-attr]
+        assert store.put("h", images(1, seed=1)[0]).revision == 6
+    finally:
+        store.close()
 
 
 def test_without_a_configured_token_admin_calls_are_refused(tmp_path: Path) -> None:
