@@ -179,13 +179,17 @@ def _last_saved(folder: Path) -> int:
 
 
 def _record_saved(folder: Path, version: int) -> None:
-    # Under a lock: two writers comparing and replacing at once could move the mark backwards.
-    with open(folder / f"{LAST_SAVED}.lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    # Under a lock on the model folder itself: two writers comparing and replacing at once could
+    # move the mark backwards.
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
         if version > _last_saved(folder):
             tmp = folder / f"{LAST_SAVED}.{uuid.uuid4().hex}"
             tmp.write_text(f"{version}\n")
             os.replace(tmp, folder / LAST_SAVED)
+    finally:
+        os.close(fd)  # closing releases the lock
 
 
 def read_manifest(path: Path) -> Manifest:

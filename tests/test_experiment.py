@@ -20,6 +20,7 @@ import pytest
 
 from dpn.experiment import main
 from dpn.experiment_report import TABLE_COLUMN, eval_curve, normalise
+from metric.checkpoint import list_versions
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -88,7 +89,7 @@ def test_every_stage_wrote_its_outputs(outcome: Outcome) -> None:
 
 def test_resume_reuses_data_and_models_and_skips_finished_runs(outcome: Outcome) -> None:
     out = outcome.out
-    assert sorted(p.name for p in (out / "models" / "dpn").iterdir()) == ["1"]  # reused, not retrained
+    assert list_versions(out / "models", "dpn") == [1]  # reused, not retrained
     assert len(outcome.marks_after_first) == 2  # dpn and oracle
     for marker, mtime in outcome.marks_after_first.items():
         rerun = marker.stat().st_mtime_ns != mtime
