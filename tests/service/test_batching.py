@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -88,19 +89,10 @@ def test_batcher_splits_rows_carries_overflow_and_keeps_versions_apart(repo: Pat
         assert batcher.passes >= 2  # two versions never share a pass
         # One version, 2 + 2 + 3 images at max_batch 5, all queued while the worker is held: one
         # pass takes 2 + 2, and the block that does not fit is carried into exactly one more.
-        passes, held, gate = batcher.passes, threading.Event(), threading.Event()
-
-        def hold() -> None:
-            held.set()
-            gate.wait(30)
-
-        holder = threading.Thread(target=batcher.run, args=(hold,))
-        holder.start()
-        assert held.wait(30)
-        queued = [(v1, images(n, seed=5 + n)) for n in (2, 2, 3)]
-        futures = [batcher.submit(version, batch) for version, batch in queued]
-        gate.set()
-        holder.join(30)
+        passes = batcher.passes
+        with worker_held(batcher):
+            queued = [(v1, images(n, seed=5 + n)) for n in (2, 2, 3)]
+            futures = [batcher.submit(version, batch) for version, batch in queued]
         for future, (_, batch) in zip(futures, queued, strict=True):
             np.testing.assert_allclose(
                 future.result(timeout=30), direct_embeddings(repo, 1, batch), atol=1e-5
@@ -108,6 +100,25 @@ def test_batcher_splits_rows_carries_overflow_and_keeps_versions_apart(repo: Pat
         assert batcher.passes - passes == 2
     finally:
         batcher.stop()
+
+
+@contextmanager
+def worker_held(batcher: Batcher) -> Iterator[None]:
+    """The batcher's worker busy (in a `run` call) until the block ends: what is submitted queues."""
+    held, gate = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        held.set()
+        gate.wait(30)
+
+    holder = threading.Thread(target=batcher.run, args=(hold,))
+    holder.start()
+    assert held.wait(30)
+    try:
+        yield
+    finally:
+        gate.set()
+        holder.join(30)
 
 
 def submit_together(batcher: Batcher, blocks: list[tuple[ServedVersion, np.ndarray]], repo: Path) -> None:
@@ -133,22 +144,12 @@ def test_stop_finishes_what_was_queued_and_refuses_what_comes_after(repo: Path) 
     v1 = served(repo, 1)
     batcher = Batcher(max_batch=4, max_delay_ms=1.0, metrics=Metrics())
     batcher.start()
-    held, gate = threading.Event(), threading.Event()
-
-    def hold() -> None:
-        held.set()
-        gate.wait(30)
-
-    holder = threading.Thread(target=batcher.run, args=(hold,))
-    holder.start()
-    assert held.wait(30)
-    kept, dropped = batcher.submit(v1, images(1)), batcher.submit(v1, images(1, seed=1))
-    assert dropped.cancel()  # a caller that gave up (asyncio cancels the future it wrapped)
-    stopper = threading.Thread(target=batcher.stop)
-    stopper.start()
-    gate.set()
+    with worker_held(batcher):
+        kept, dropped = batcher.submit(v1, images(1)), batcher.submit(v1, images(1, seed=1))
+        assert dropped.cancel()  # a caller that gave up (asyncio cancels the future it wrapped)
+        stopper = threading.Thread(target=batcher.stop)
+        stopper.start()
     stopper.join(30)
-    holder.join(30)
     assert not stopper.is_alive()
     np.testing.assert_allclose(kept.result(timeout=1), direct_embeddings(repo, 1, images(1)), atol=1e-5)
     with pytest.raises(RuntimeError, match="not running"):
