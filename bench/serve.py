@@ -24,21 +24,15 @@ Prints tables and writes JSON (rows + machine) to --out.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import subprocess
 import sys
 import tempfile
-import time
-from collections.abc import Callable, Iterator
-from contextlib import ExitStack, contextmanager
+from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import torch
 import tyro
@@ -46,7 +40,6 @@ from serve_load import (  # a sibling module: bench/ is on sys.path when run as 
     Row,
     concurrent_http,
     concurrent_zenoh,
-    free_port,
     http_calls,
     images_of,
     measure,
@@ -65,12 +58,11 @@ from serve_report import (
     scrape,
     split_of,
 )
+from serve_servers import dpn_serve, litserve
 
 from metric.checkpoint import load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
 from metric.malloc import keep_freed_memory
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @dataclass
@@ -101,80 +93,6 @@ class Config:
     """Also run the LitServe peer (needs `pip install litserve`)."""
     out: Path = Path("bench/results/serve.json")
     """Where the JSON results go."""
-
-
-def wait_http(url: str, proc: subprocess.Popen[bytes], timeout: float = 90) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            if httpx.get(url, timeout=2).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"{url} not ready after {timeout} s")
-
-
-@contextmanager
-def subprocess_server(args: list[str], ready_url: str, env: dict[str, str]) -> Iterator[None]:
-    proc = subprocess.Popen(args, env={**os.environ, **env}, cwd=ROOT, start_new_session=True)
-    try:
-        wait_http(ready_url, proc)
-        yield
-    finally:
-        # The whole session: LitServe's API server and inference workers are its children.
-        os.killpg(proc.pid, signal.SIGTERM)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=20)
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
-@contextmanager
-def dpn_serve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterator[tuple[int, Any]]:
-    """`dpn serve` with HTTP and Zenoh on free ports; yields (http port, client Zenoh session)."""
-    import zenoh
-
-    from metric.zenoh_config import zenoh_config
-
-    port, zport = free_port(), free_port()
-    args = [
-        sys.executable, "-m", "dpn", "serve", "--repo", str(repo), "--port", str(port),
-        "--goals-db", str(repo.parent / "goals.sqlite"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
-        "--no-zenoh-scouting", "--namespace", "bench", "--log-level", "warning", "--precision", precision,
-        "--bf16-tolerance", "1",  # a random-init encoder's flat maps exceed the default (docs/benchmarks.md)
-        "--max-batch", str(max_batch), "--max-delay-ms", str(cfg.max_delay_ms),
-        "--torch-threads", str(cfg.threads), "--poll-interval-s", "0",
-        "--inline-forward" if cfg.inline else "--no-inline-forward",
-        "--keep-freed-memory" if cfg.keep_freed_memory else "--no-keep-freed-memory",
-    ]  # fmt: skip
-    with subprocess_server(args, f"http://127.0.0.1:{port}/readyz", {}):
-        session = zenoh.open(
-            zenoh_config("peer", connect=[f"tcp/127.0.0.1:{zport}"], multicast_scouting=False)
-        )
-        try:
-            deadline = time.monotonic() + 20
-            while not list(session.liveliness().get("bench/service/*", timeout=1)):
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the service's Zenoh token did not appear")
-            yield port, session
-        finally:
-            session.close()
-
-
-@contextmanager
-def litserve(repo: Path, cfg: Config, precision: str, max_batch: int) -> Iterator[int]:
-    port = free_port()
-    args = [
-        sys.executable, str(ROOT / "bench" / "serve_litserve.py"), str(version_path(repo, "bench", 1)),
-        str(port), precision, str(cfg.threads), str(max_batch),
-        "keep-freed" if cfg.keep_freed_memory else "glibc-default",
-    ]  # fmt: skip
-    with subprocess_server(args, f"http://127.0.0.1:{port}/health", {"PYTHONPATH": str(ROOT)}):
-        yield port
 
 
 # ---------------------------------------------------------------- the benchmark
