@@ -20,7 +20,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 from metric.checkpoint import (
@@ -35,25 +34,13 @@ from metric.checkpoint import (
 from service.errors import ServiceError
 from service.goals import GoalStore
 from service.metrics import Metrics
+from service.model_state import ModelState
 from service.served import ServedVersion, bf16_probe_images, pick_device
 from service.settings import Settings
 
 __all__ = ["ModelState", "Registry", "ServedVersion", "bf16_probe_images"]
 
 log = logging.getLogger("dpn.service")
-
-
-@dataclass
-class ModelState:
-    """Versions of one model name: loaded (activation order; pinned loads at the end), active, refused, seen."""
-
-    name: str
-    loaded: dict[int, ServedVersion] = field(default_factory=dict)
-    active: ServedVersion | None = None
-    refused: dict[int, str] = field(default_factory=dict)
-    seen: set[int] = field(default_factory=set)
-    refused_files: dict[int, tuple[tuple[str, int, int], ...]] = field(default_factory=dict)
-    """Each refused version's files (name, size, mtime) when refused: a change means look again."""
 
 
 class Registry:
@@ -252,7 +239,7 @@ class Registry:
                     self._restore(state, *self._recorded.pop(name))
                 present = list_versions(self.settings.repo, name)
                 if present:  # an empty listing may be a briefly unmounted repository: forget nothing
-                    self._forget_changed(state, set(present))
+                    state.forget_changed(self.settings.repo, set(present))
                 new = [v for v in present if v not in state.seen]
                 # Newest first: a refused newest falls back to the one before it, and older ones
                 # that appeared together are only recorded (ops can still activate them).
@@ -266,23 +253,6 @@ class Registry:
                 state.seen.update(new)
                 if new and state.active is not None:
                     self.goals.record_active(name, state.active.version, max(state.seen))
-
-    def _forget_changed(self, state: ModelState, present: set[int]) -> None:
-        """Forget versions whose folder is gone, so that a number saved again is a new version, and
-        look again at refused versions whose files changed (a copy still being written when seen)."""
-        for version in (state.seen | set(state.refused) | set(state.loaded)) - present:
-            state.seen.discard(version)
-            state.refused.pop(version, None)
-            state.refused_files.pop(version, None)
-            served = state.loaded.get(version)
-            if served is not None and served is not state.active:  # the active one keeps answering
-                del state.loaded[version]
-                log.info("%s: version %d was removed from the repository; unloaded it", state.name, version)
-        for version, files in list(state.refused_files.items()):
-            if files_signature(version_path(self.settings.repo, state.name, version)) != files:
-                del state.refused[version], state.refused_files[version]
-                state.seen.discard(version)
-                log.info("%s: refused version %d changed on disk; checking it again", state.name, version)
 
     def _still_on_disk(self, state: ModelState, version: int) -> ServedVersion | None:
         """A loaded version (pinned before the poller saw it), if its folder still holds those weights."""
