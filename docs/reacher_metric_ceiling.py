@@ -11,7 +11,9 @@ each kind would score, so a learned row is read against them rather than against
 
 With `--names` (as `dpn eval-metric` takes them, from `--repo`), it also scores those models against
 four true distances on the same pairs: the fingertip, the arm's pose (16 points along both links),
-elbow + fingertip, and the joint angles.
+elbow + fingertip, and the joint angles. With `--point-norms` as well, it scores each model's
+feature points under other reductions than the served Huber sum (docs/method.md, finding 15): the
+p-norm over the points' displacements, p = 2, 4, 8 and the largest one.
 """
 
 from __future__ import annotations
@@ -21,18 +23,39 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from metric.reward import huber
 from sim.dataset import Dataset
 from sim.reacher import arm_points
 from trainer.evaluate import load_models, parse_names
 from trainer.metric_scores import (
+    DistanceFn,
+    EvalFrames,
     MetricModel,
+    PairSets,
+    embed,
     eval_frames,
     metric_distance_fn,
     sample_pair_sets,
     spearman_scores,
     true_distance_fn,
 )
+
+
+def point_norm(order: float) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The `order`-norm over feature points of each point's displacement, of differences [N, 2K]."""
+    return lambda d: d.view(len(d), -1, 2).norm(dim=-1).norm(p=order, dim=-1)
+
+
+# Reductions of a latent difference [N, D] (D = 2 x feature points) into one distance per row.
+REDUCTIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    "Huber sum (served)": lambda d: huber(d).sum(-1),
+    "point p = 2": point_norm(2),
+    "point p = 4": point_norm(4),
+    "point p = 8": point_norm(8),
+    "largest point": point_norm(float("inf")),
+}
 
 
 def wrapped(delta: np.ndarray) -> np.ndarray:
@@ -58,6 +81,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repo", type=Path, default=Path("models"))
     parser.add_argument("--names", default="", help="also score these models against four true distances")
+    parser.add_argument(
+        "--point-norms", action="store_true", help="with --names: also score other reductions of the points"
+    )
     args = parser.parse_args()
 
     dataset = Dataset.open(args.data)
@@ -74,8 +100,8 @@ def main() -> None:
         def joints(order: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
             return lambda a, b: np.linalg.norm(wrapped(q[a] - q[b]), ord=order, axis=-1)
 
-        def pts(p: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-            return lambda a, b: np.linalg.norm(p[a] - p[b], axis=-1).sum(axis=-1)
+        def pts(p: np.ndarray, order: float = 1) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+            return lambda a, b: np.linalg.norm(np.linalg.norm(p[a] - p[b], axis=-1), ord=order, axis=-1)
 
         return {
             "joint angles, L2 (wrapped)": joints(2),
@@ -83,6 +109,8 @@ def main() -> None:
             "elbow position only": lambda a, b: np.linalg.norm(elbow[a] - elbow[b], axis=-1),
             "elbow + fingertip positions (equal weight)": pts(np.stack([elbow, tip], axis=1)),
             "16 points spread evenly along the arm": pts(points),
+            "16 points along the arm, p = 4 over their displacements": pts(points, 4),
+            "16 points along the arm, the largest displacement": pts(points, np.inf),
             "elbow + 2 x fingertip": pts(np.stack([elbow, tip, tip], axis=1)),
             "fingertip position (the true distance itself)": lambda a, b: np.linalg.norm(
                 tip[a] - tip[b], axis=-1
@@ -108,6 +136,33 @@ def main() -> None:
         cells = [spearman_scores(metric, fn, len(frames.images), sets) for fn in truths.values()]
         scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
         print(f"| {loaded.manifest.name}:{loaded.manifest.version} | " + " | ".join(scores) + " |")
+    if args.point_norms:
+        point_norm_table(args, frames, sets, truth, table["16 points spread evenly along the arm"])
+
+
+def reduced_distance(emb: torch.Tensor, reduce: Callable[[torch.Tensor], torch.Tensor]) -> DistanceFn:
+    return lambda a, b: reduce(emb[torch.from_numpy(a)] - emb[torch.from_numpy(b)]).numpy()
+
+
+def point_norm_table(
+    args: argparse.Namespace,
+    frames: EvalFrames,
+    sets: PairSets,
+    tip: DistanceFn,
+    arm: DistanceFn,
+) -> None:
+    """Each model's feature points under every reduction, against the fingertip and the arm's pose."""
+    print("\n| model | reduction | fingertip: pairs / goals / local | arm pose: pairs / goals / local |")
+    print("|---|---|---|---|")
+    for loaded in load_models(args.repo, parse_names(args.names)):
+        emb = embed(loaded.encoder, frames.images).double()
+        for name, reduce in REDUCTIONS.items():
+            metric = reduced_distance(emb, reduce)
+            cells = [spearman_scores(metric, t, len(frames.images), sets) for t in (tip, arm)]
+            scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
+            print(
+                f"| {loaded.manifest.name}:{loaded.manifest.version} | {name} | " + " | ".join(scores) + " |"
+            )
 
 
 if __name__ == "__main__":

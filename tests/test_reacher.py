@@ -54,6 +54,20 @@ def test_arm_points_lie_on_the_simulated_arm(env):
     np.testing.assert_allclose(steps[:, 8:], FOREARM / 8, atol=1e-9)
 
 
+def test_the_arm_moves_most_at_the_elbow_or_the_fingertip():
+    """docs/method.md, finding 15: a point's displacement is convex along each link, so between two
+    poses no point of the arm moves farther than the elbow or the fingertip does."""
+    rng = np.random.default_rng(4)
+    a, b = (
+        arm_points(rng.uniform(-np.pi, np.pi, (500, 2)), 32),
+        arm_points(rng.uniform(-np.pi, np.pi, (500, 2)), 32),
+    )
+    moved = np.linalg.norm(a - b, axis=-1)  # [500, 64]
+    ends = np.maximum(moved[:, 31], moved[:, 63])
+    np.testing.assert_allclose(moved.max(axis=1), ends, rtol=1e-12)
+    assert (moved[:, 63] < moved[:, 31]).any()  # the elbow is sometimes the farthest: not the tip alone
+
+
 def test_registered_and_made():
     env = gymnasium.make(sim.REACHER_ID, image_size=32)
     assert env.spec is not None and env.spec.max_episode_steps == 50
