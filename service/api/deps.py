@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
@@ -135,14 +135,21 @@ def version_headers(served: ServedVersion) -> dict[str, str]:
 
 
 def reply(
-    request: Request, response: Response, served: ServedVersion, body: BaseModel, array: np.ndarray
+    request: Request,
+    response: Response,
+    served: ServedVersion,
+    body: Callable[[], BaseModel],
+    array: np.ndarray,
 ) -> Any:
-    """The JSON body, or `array` as npy when the client accepts it; both name the version."""
+    """The JSON body, or `array` as npy when the client accepts it; both name the version.
+
+    `body` is built only for a JSON reply: a batch of 64 embeddings as a validated pydantic model
+    costs ~0.1 ms that an npy reply does not need."""
     headers = version_headers(served)
     if wants_npy(request):
         return Response(encode_npy(array), media_type=NPY_MEDIA_TYPE, headers=headers)
     response.headers.update(headers)
-    return body
+    return body()
 
 
 def body_doc(schema: type[BaseModel], npy: str) -> dict[str, Any]:

@@ -49,5 +49,9 @@ async def embed(
         images = parse_npy(raw)
     job = service.inference.start_embed(images, await resolve(service, model, version))
     embeddings = job.finish(await asyncio.wrap_future(job.future))
-    result = EmbedResponse(embeddings=embeddings.tolist(), model=job.served.name, version=job.served.version)
-    return reply(request, response, job.served, result, embeddings)
+    served = job.served
+
+    def result() -> EmbedResponse:
+        return EmbedResponse(embeddings=embeddings.tolist(), model=served.name, version=served.version)
+
+    return reply(request, response, served, result, embeddings)

@@ -70,10 +70,11 @@ async def reward(
         images, await resolve(service, model, version), goal_id=goal_id, goal_image=goal_image
     )
     rewards, distances = job.finish(await asyncio.wrap_future(job.future))
-    result = RewardResponse(
-        rewards=rewards.tolist(),
-        distances=distances.tolist(),
-        model=job.served.name,
-        version=job.served.version,
-    )
-    return reply(request, response, job.served, result, np.stack([rewards, distances], axis=1))
+    served = job.served
+
+    def result() -> RewardResponse:
+        return RewardResponse(
+            rewards=rewards.tolist(), distances=distances.tolist(), model=served.name, version=served.version
+        )
+
+    return reply(request, response, served, result, np.stack([rewards, distances], axis=1))
