@@ -30,7 +30,8 @@ log = logging.getLogger("dpn.service")
 def build_service(settings: Settings) -> tuple[Service, Batcher]:
     metrics = Metrics()
     goal_store = GoalStore(settings.goals_db)
-    metrics.goals.set(len(goal_store))
+    # Counted at each scrape: replicas sharing one goals database see each other's writes.
+    metrics.goals.set_function(lambda: len(goal_store))
     registry = Registry(settings, goal_store, metrics)
     batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics, settings.max_queue_images)
     registry.on_model_thread = batcher.run

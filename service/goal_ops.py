@@ -12,7 +12,6 @@ import numpy as np
 
 from service.errors import ServiceError
 from service.goals import Goal, check_goal_id
-from service.metrics import Metrics
 from service.registry import Registry
 from service.settings import Settings
 
@@ -47,7 +46,7 @@ def as_goal_image(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def put_goal(registry: Registry, metrics: Metrics, goal_id: str, image: np.ndarray) -> Goal:
+def put_goal(registry: Registry, goal_id: str, image: np.ndarray) -> Goal:
     """Validate and store a goal (replacing any of that id); 400 naming the problem."""
     goal_id_or_400(goal_id)
     image = as_goal_image(image)
@@ -59,7 +58,6 @@ def put_goal(registry: Registry, metrics: Metrics, goal_id: str, image: np.ndarr
         )
     goal = registry.goals.put(goal_id, image)
     registry.forget_goal(goal_id)
-    metrics.goals.set(len(registry.goals))
     return goal
 
 
@@ -70,13 +68,12 @@ def get_goal(registry: Registry, goal_id: str) -> Goal:
     return goal
 
 
-def delete_goal(registry: Registry, metrics: Metrics, goal_id: str) -> Goal:
+def delete_goal(registry: Registry, goal_id: str) -> Goal:
     """Remove a goal; returns what was removed (404 if there was none)."""
     goal = registry.goals.get(goal_id_or_400(goal_id))
     if goal is None or not registry.goals.delete(goal_id):
         raise ServiceError(404, f"unknown goal_id {goal_id!r}")
     registry.forget_goal(goal_id)
-    metrics.goals.set(len(registry.goals))
     return goal
 
 

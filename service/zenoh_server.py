@@ -279,7 +279,7 @@ class ZenohServer:
         goal_id = self._goal_id(meta, write=True)
         if len(frames) != 1:
             raise ServiceError(400, f"goals/put takes one frame (uint8 [H, W, 3]), got {len(frames)}")
-        goal = goal_ops.put_goal(self.registry, self.metrics, goal_id, frames[0])
+        goal = goal_ops.put_goal(self.registry, goal_id, frames[0])
         return json.dumps(goal_ops.goal_dict(goal)).encode(), JSON_MEDIA_TYPE, None
 
     def _goal_get(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
@@ -292,5 +292,5 @@ class ZenohServer:
 
     def _goal_delete(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
         goal_id = self._goal_id(self._meta(query), write=True)
-        goal = goal_ops.delete_goal(self.registry, self.metrics, goal_id)
+        goal = goal_ops.delete_goal(self.registry, goal_id)
         return json.dumps(goal_ops.goal_dict(goal)).encode(), JSON_MEDIA_TYPE, None

@@ -55,7 +55,7 @@ async def put_goal(request: Request, service: ServiceDep, goal_id: str = GoalId)
         image = decode_one_png(parse_json(raw, GoalRequest).image, "image")
     else:
         image = parse_npy(raw)
-    return info(goal_ops.put_goal(service.registry, service.metrics, goal_id, image))
+    return info(goal_ops.put_goal(service.registry, goal_id, image))
 
 
 @router.get("", response_model=GoalList)
@@ -76,4 +76,4 @@ async def get_goal(request: Request, service: ServiceDep, goal_id: str = GoalId)
 @router.delete("/{goal_id}", response_model=GoalInfo, responses=ERRORS, dependencies=[Depends(goal_writer)])
 async def delete_goal(service: ServiceDep, goal_id: str = GoalId) -> GoalInfo:
     """Remove a goal; returns what was removed."""
-    return info(goal_ops.delete_goal(service.registry, service.metrics, goal_id))
+    return info(goal_ops.delete_goal(service.registry, goal_id))

@@ -155,8 +155,15 @@ def test_a_goal_registered_on_one_replica_resolves_on_another(cluster: Cluster) 
     after = httpx.post(f"{first.url}/v1/reward", json=body).json()["rewards"]
     assert after != before.json()["rewards"]
     assert httpx.post(f"{second.url}/v1/reward", json=body).json()["rewards"] == after
+    assert goals_gauge(first) == goals_gauge(second) == 1  # counted from the shared file
     assert httpx.delete(f"{first.url}/v1/goals/shared-goal").status_code == 200
     assert httpx.post(f"{second.url}/v1/reward", json=body).status_code == 404
+    assert goals_gauge(first) == goals_gauge(second) == 0
+
+
+def goals_gauge(replica: Replica) -> float:
+    text = httpx.get(f"{replica.url}/metrics").text
+    return next(float(line.split()[1]) for line in text.splitlines() if line.startswith("dpn_goals "))
 
 
 def test_find_workers_lists_the_live_sim_workers(cluster: Cluster) -> None:
