@@ -54,6 +54,18 @@ def test_alphas_receive_gradients_and_change(reacher: Path) -> None:
     assert torch.all(model.alphas.detach() != before)
 
 
+def test_fixed_alphas_keep_their_init_while_the_rest_learns(reacher: Path) -> None:
+    torch.manual_seed(0)
+    model = DPN(tiny(learn_alpha=False, alpha_init=0.05), action_dim=2, horizon=1)
+    encoder = list(model.encoder.parameters())
+    before = [p.detach().clone() for p in encoder]
+    model.loss(batch_of(reacher))[0].backward()
+    assert model.alphas.grad is None
+    torch.optim.Adam(model.parameters(), lr=1e-3).step()
+    assert torch.all(model.alphas.detach() == 0.05)
+    assert any(not torch.equal(old, new.detach()) for old, new in zip(before, encoder, strict=True))
+
+
 def test_encoder_learns_only_through_the_second_order_path(reacher: Path) -> None:
     # With z'(0) = 0 the images reach the actions only through the planner's gradient steps, so the
     # encoder gets a gradient exactly when those steps are differentiated (create_graph=True).

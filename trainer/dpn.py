@@ -87,7 +87,9 @@ class DPN(Method):
         # One linear layer for both heads is the same map as two heads on a shared hidden layer.
         self.inference = mlp(action_dim, config.small_hidden, 2 * z_dim, act)
         self.decoder = mlp(z_dim, config.small_hidden, action_dim, act)
-        self.alphas = nn.Parameter(torch.full((config.n_plan_steps,), float(config.alpha_init)))
+        self.alphas = nn.Parameter(
+            torch.full((config.n_plan_steps,), float(config.alpha_init)), requires_grad=config.learn_alpha
+        )
 
     # -- the model ---------------------------------------------------------------------------------
 
