@@ -9,6 +9,8 @@ torch thread count, in one process tree (this process is the client; servers are
 - litserve-png / litserve-npy: the same version behind LitServe (JSON bodies: PNGs, or base64 npy);
 - per precision (fp32, bf16 autocast) and batch size (1, 8, 64): images/s, p50 and p99 latency,
   and the ratio of throughput to the ceiling's at the same batch size and precision;
+- pipelined (`<path> x2`, largest batch): the same requests with two in flight, so that one
+  request's transfer overlaps the other's forward pass (`--inflight`);
 - where the time goes (http-npy, zenoh): per call, the client's time against the server's own
   histograms over the same calls (arrival to reply, Zenoh hand-off, batcher wait, forward pass);
 - batching: 16 concurrent single-image clients with dynamic batching on (max_batch 64) and off (1),
@@ -87,6 +89,8 @@ class Config:
     """glibc malloc reuse (metric/malloc.py) in this process, the servers and the peer alike."""
     clients: int = 16
     """Concurrent single-image clients in the batching rows."""
+    inflight: int = 2
+    """Requests kept in flight by the pipelined rows (`<path> x2`, largest batch only; 1: no such rows)."""
     max_delay_ms: float = 2.0
     """The service's batching delay."""
     litserve: bool = True
@@ -133,21 +137,26 @@ def interleaved(
     path: str,
     precision: str,
     batch: int,
-    call: Callable[[], Any],
+    call: Callable[[], Any] | Callable[[], Row],
     cfg: Config,
     splits: list[Split] | None = None,
     port: int = 0,
+    timed: bool = False,
 ) -> Row:
     """`repeats` x (the ceiling, then the row); ratios against the ceiling measured just before.
 
     With `splits`, the server's /metrics are scraped around each repeat's timed calls (after its
-    warm-up), and the split of those calls' time is appended.
+    warm-up), and the split of those calls' time is appended. With `timed`, `call` measures a
+    whole repeat itself and returns its Row (the pipelined rows).
     """
     rows, ceilings = [], []
     server: Sums = {}
     for _ in range(cfg.repeats):
         ceilings.append(ceiling.measure(precision, batch))
-        if splits is None:
+        if timed:
+            row = call()
+            assert isinstance(row, Row)
+        elif splits is None:
             row = measure(path, precision, batch, call, cfg.seconds)
         else:
             for _ in range(3):
@@ -200,7 +209,26 @@ def path_rows(
                 rows.append(interleaved(ceiling, path, precision, batch, call, cfg, ours, port))
             finally:
                 close()
+            if batch == max(cfg.batch_sizes) and cfg.inflight > 1 and path != "http-json":
+                rows.append(pipelined(ceiling, port, session, cfg, precision, path, images))
     return rows
+
+
+def pipelined(
+    ceiling: Ceiling, port: int, session: Any, cfg: Config, precision: str, path: str, images: np.ndarray
+) -> Row:
+    """`path` with `cfg.inflight` requests in flight (one connection or thread each), so that one
+    request's transfer overlaps another's forward pass, as a client feeding batches would."""
+    name, batch = f"{path} x{cfg.inflight}", len(images)
+
+    def repeat() -> Row:
+        if path == "zenoh":
+            lat, elapsed = concurrent_zenoh(session, images, cfg.inflight, cfg.seconds)
+        else:
+            lat, elapsed = concurrent_http(port, path, images, cfg.inflight, cfg.seconds)
+        return summarize(name, precision, batch, lat, elapsed)
+
+    return interleaved(ceiling, name, precision, batch, repeat, cfg, timed=True)
 
 
 def run(cfg: Config) -> dict[str, Any]:
@@ -293,13 +321,15 @@ def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:
                 for label, (port, session) in dpn.items():
                     for path in ("http-npy", "zenoh"):
                         if path == "zenoh":
-                            lat, elapsed = concurrent_zenoh(session, image, cfg.clients, cfg.seconds)
+                            lat, elapsed = concurrent_zenoh(session, image[None], cfg.clients, cfg.seconds)
                         else:
-                            lat, elapsed = concurrent_http(port, path, image, cfg.clients, cfg.seconds)
+                            lat, elapsed = concurrent_http(port, path, image[None], cfg.clients, cfg.seconds)
                         name = f"{path} {label}"
                         runs.setdefault(name, []).append(summarize(name, precision, 1, lat, elapsed))
                 for label, port in lit.items():
-                    lat, elapsed = concurrent_http(port, "litserve-npy", image, cfg.clients, cfg.seconds)
+                    lat, elapsed = concurrent_http(
+                        port, "litserve-npy", image[None], cfg.clients, cfg.seconds
+                    )
                     name = f"litserve {label}"
                     runs.setdefault(name, []).append(summarize(name, precision, 1, lat, elapsed))
             for name, reps in runs.items():

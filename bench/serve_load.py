@@ -150,10 +150,10 @@ def http_calls(port: int, kind: str, images: np.ndarray) -> tuple[Callable[[], A
 
 
 def concurrent_http(
-    port: int, kind: str, image: np.ndarray, clients: int, seconds: float
+    port: int, kind: str, images: np.ndarray, clients: int, seconds: float
 ) -> tuple[list[float], float]:
-    """`clients` connections each sending single-image requests back to back; their latencies."""
-    body = encode_npy(image[None])
+    """`clients` connections each sending requests of `images` back to back; their latencies."""
+    body = encode_npy(images)
     path, ctype = "/v1/embed", NPY_MEDIA_TYPE
     if kind.startswith("litserve"):
         body = json.dumps({"npy": base64.b64encode(body).decode()}).encode()
@@ -183,9 +183,10 @@ def concurrent_http(
 
 
 def concurrent_zenoh(
-    session: Any, image: np.ndarray, clients: int, seconds: float
+    session: Any, images: np.ndarray, clients: int, seconds: float
 ) -> tuple[list[float], float]:
-    payload = encode_frames(image[None])
+    """`clients` threads on one session each sending queries of `images` back to back."""
+    payload = encode_frames(images)
     latencies: list[float] = []
     lock = threading.Lock()
 

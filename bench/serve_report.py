@@ -126,7 +126,7 @@ def load_avg() -> tuple[float, float, float]:
 
 def print_table(title: str, rows: list[Row], ceiling_label: str = "ceil p50") -> None:
     print(
-        f"\n{title}\n{'path':<14} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
+        f"\n{title}\n{'path':<16} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
         f"{'ratio':>6} {'repeats':<17} {ceiling_label:>8}"
     )
     for r in rows:
@@ -134,6 +134,6 @@ def print_table(title: str, rows: list[Row], ceiling_label: str = "ceil p50") ->
         spread = "/".join(f"{x:.2f}" for x in r.ratios)
         ceil = f"{r.ceiling_p50_ms:.2f}" if r.ceiling_p50_ms is not None else ""
         print(
-            f"{r.path:<14} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} "
+            f"{r.path:<16} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} "
             f"{r.p99_ms:>8.2f} {ratio:>6} {spread:<17} {ceil:>8}"
         )
