@@ -209,9 +209,13 @@ def path_rows(
                 rows.append(interleaved(ceiling, path, precision, batch, call, cfg, ours, port))
             finally:
                 close()
-            if batch == max(cfg.batch_sizes) and cfg.inflight > 1 and path != "http-json":
+            # Binary bodies only: the concurrent load generators send npy (LitServe's wrapped in JSON).
+            if batch == max(cfg.batch_sizes) and cfg.inflight > 1 and path in PIPELINED:
                 rows.append(pipelined(ceiling, port, session, cfg, precision, path, images))
     return rows
+
+
+PIPELINED = ("http-npy", "zenoh", "litserve-npy")
 
 
 def pipelined(
