@@ -39,7 +39,7 @@ def spearmans(
 ) -> dict[str, float]:
     dataset = Dataset.open(data)
     episodes = dataset.load()
-    _, val_idx = dataset.split(config.val_fraction, config.seed)
+    _, val_idx = dataset.split(config.val_fraction, config.split_seed)  # the episodes training held out
     images = episodes["images"][val_idx]  # [E,T+1,S,S,3]
     pos = episodes["true_pos"][val_idx][:, :, 0]  # fingertip [E,T+1,2]
     e, t1 = images.shape[:2]
