@@ -90,7 +90,9 @@ class Config:
     clients: int = 16
     """Concurrent single-image clients in the batching rows."""
     inflight: int = 2
-    """Requests kept in flight by the pipelined rows (`<path> x2`, largest batch only; 1: no such rows)."""
+    """Requests in flight in the pipelined rows (`<path> x2`; largest batch only, 1: none).
+
+    Below the servers' max_batch (64) two requests may share one pass; at 64 each is its own."""
     max_delay_ms: float = 2.0
     """The service's batching delay."""
     litserve: bool = True

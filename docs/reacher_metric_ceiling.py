@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from metric.reward import huber
 from sim.dataset import Dataset
 from sim.reacher import arm_points
 from trainer.evaluate import load_models, parse_names
@@ -49,8 +48,8 @@ def point_norm(order: float) -> Callable[[torch.Tensor], torch.Tensor]:
 
 
 # Reductions of a latent difference [N, D] (D = 2 x feature points) into one distance per row.
-REDUCTIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
-    "Huber sum (served)": lambda d: huber(d).sum(-1),
+REDUCTIONS: dict[str, Callable[[torch.Tensor], torch.Tensor] | None] = {
+    "Huber sum (served)": None,  # the model's own: its manifest's delta and reduction
     "point p = 2": point_norm(2),
     "point p = 4": point_norm(4),
     "point p = 8": point_norm(8),
@@ -85,6 +84,8 @@ def main() -> None:
         "--point-norms", action="store_true", help="with --names: also score other reductions of the points"
     )
     args = parser.parse_args()
+    if args.point_norms and not args.names:
+        parser.error("--point-norms scores the models of --names: give some")
 
     dataset = Dataset.open(args.data)
     episodes = dataset.load()
@@ -155,9 +156,20 @@ def point_norm_table(
     print("\n| model | reduction | fingertip: pairs / goals / local | arm pose: pairs / goals / local |")
     print("|---|---|---|---|")
     for loaded in load_models(args.repo, parse_names(args.names)):
+        config = loaded.manifest.encoder_config()
+        if config.kind != "conv_softargmax" or config.head_dim:
+            # A linear head (the VAE's) mixes the points: its dims are not (x, y) pairs.
+            print(
+                f"| {loaded.manifest.name}:{loaded.manifest.version} | (latent is not feature points) | | |"
+            )
+            continue
         emb = embed(loaded.encoder, frames.images).double()
+        m = loaded.manifest
+        served = metric_distance_fn(
+            MetricModel(loaded.encoder, m.huber_delta, m.reward_reduction), frames.images
+        )
         for name, reduce in REDUCTIONS.items():
-            metric = reduced_distance(emb, reduce)
+            metric = served if reduce is None else reduced_distance(emb, reduce)
             cells = [spearman_scores(metric, t, len(frames.images), sets) for t in (tip, arm)]
             scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
             print(

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import logging
+import math
+import sqlite3
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from functools import partial
 
 import torch
 from fastapi import FastAPI, Request
@@ -27,11 +30,19 @@ from service.settings import Settings
 log = logging.getLogger("dpn.service")
 
 
+def goal_count(goals: GoalStore) -> float:
+    """dpn_goals, counted at each scrape so that replicas sharing one goals database agree; NaN if
+    the database cannot be read (closed at shutdown, locked): a gauge is not worth a failed /metrics."""
+    try:
+        return float(len(goals))
+    except sqlite3.Error:
+        return math.nan
+
+
 def build_service(settings: Settings) -> tuple[Service, Batcher]:
     metrics = Metrics()
     goal_store = GoalStore(settings.goals_db)
-    # Counted at each scrape: replicas sharing one goals database see each other's writes.
-    metrics.goals.set_function(lambda: len(goal_store))
+    metrics.goals.set_function(partial(goal_count, goal_store))
     registry = Registry(settings, goal_store, metrics)
     batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics, settings.max_queue_images)
     registry.on_model_thread = batcher.run

@@ -264,3 +264,22 @@ def test_models_that_held_out_different_episodes_are_not_scored_together(
     assert "--split-seed" in err and "'a:1': (0.25, 0)" in err and "'b:1': (0.25, 1)" in err
     # Chosen explicitly, the split is the user's call.
     assert main([*argv, "--split-seed", "0", "--val-fraction", "0.25", "--goals", "2"]) == 0
+
+
+def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> None:
+    """docs/reacher_metric_ceiling.py --point-norms (docs/method.md, finding 15): latents are
+    (x0, y0, x1, y1, ...) feature points, and each reduction works on each point's displacement."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
+    spec = importlib.util.spec_from_file_location("reacher_metric_ceiling", path)
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    # Point 0 moves by (3, 4) -> 5, point 1 by (0, 1) -> 1; interleaved x, y as the soft-argmax emits.
+    diff = torch.tensor([[3.0, 4.0, 0.0, 1.0]], dtype=torch.float64)
+    reductions = script.REDUCTIONS
+    assert reductions["largest point"](diff).item() == pytest.approx(5.0)
+    assert reductions["point p = 2"](diff).item() == pytest.approx(26**0.5)
+    assert reductions["point p = 4"](diff).item() == pytest.approx((5**4 + 1) ** 0.25)
+    assert reductions["Huber sum (served)"] is None  # the model's own manifest distance

@@ -86,7 +86,7 @@ class TrainConfig:
     alpha_init: float = 0.25
     """Initial learned step size alpha_i of every planner step (the paper: 0.05)."""
     learn_alpha: bool = True
-    """Train the step sizes alpha_i (the paper: True); off, every step keeps alpha_init."""
+    """Train the step sizes alpha_i (the paper: True); off, each keeps its start (alpha_init, or --init-from's)."""
     planner_grad_clip: float = 25.0
     """Clip each segment's planner gradient dL_plan/dz' to this L2 norm (0: off; the paper: off)."""
     plan_init: PlanInit = "zero"

@@ -145,6 +145,7 @@ def test_a_goal_registered_on_one_replica_resolves_on_another(cluster: Cluster) 
     first, second = cluster.replicas
     put = httpx.put(f"{first.url}/v1/goals/shared-goal", json={"image": encode_png(images(1, 77)[0])})
     assert put.status_code == 200, put.text
+    assert goals_gauge(second) == 1  # the other replica's write, counted from the shared file
     body = {"images": [encode_png(images(1, 78)[0])], "goal_id": "shared-goal"}
     before = httpx.post(f"{first.url}/v1/reward", json=body)
     assert before.status_code == 200
@@ -155,7 +156,7 @@ def test_a_goal_registered_on_one_replica_resolves_on_another(cluster: Cluster) 
     after = httpx.post(f"{first.url}/v1/reward", json=body).json()["rewards"]
     assert after != before.json()["rewards"]
     assert httpx.post(f"{second.url}/v1/reward", json=body).json()["rewards"] == after
-    assert goals_gauge(first) == goals_gauge(second) == 1  # counted from the shared file
+    assert goals_gauge(first) == goals_gauge(second) == 1
     assert httpx.delete(f"{first.url}/v1/goals/shared-goal").status_code == 200
     assert httpx.post(f"{second.url}/v1/reward", json=body).status_code == 404
     assert goals_gauge(first) == goals_gauge(second) == 0

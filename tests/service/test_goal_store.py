@@ -9,6 +9,7 @@ import numpy as np
 from service_helpers import TOKEN, images, make_repo, pngs, running, settings_for
 
 from metric.wire import decode_png, encode_png
+from service.app import build_service
 from service.goals import SCHEMA, GoalStore
 
 
@@ -97,3 +98,14 @@ def test_without_a_configured_token_admin_calls_are_refused(tmp_path: Path) -> N
             "/v1/models/reacher/activate", json={"version": 1}, headers={"Authorization": "Bearer x"}
         )
         assert r.status_code == 401 and "DPN_ADMIN_TOKEN" in r.json()["detail"]
+
+
+def test_dpn_goals_counts_the_shared_file_and_survives_its_closing(tmp_path: Path) -> None:
+    settings = settings_for(make_repo(tmp_path, versions=1))
+    service, _ = build_service(settings)
+    replica = GoalStore(settings.goals_db)  # another replica on the same file
+    replica.put("theirs", images(1, seed=51)[0])
+    assert b"dpn_goals 1.0" in service.metrics.render()
+    service.goals.close()  # as at shutdown: a scrape still answers
+    assert b"dpn_goals NaN" in service.metrics.render()
+    replica.close()
