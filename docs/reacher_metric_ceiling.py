@@ -20,11 +20,13 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from metric.reward import Reduction, distance
 from sim.dataset import Dataset
 from sim.reacher import arm_points
 from trainer.evaluate import load_models, parse_names
@@ -135,10 +137,18 @@ def main() -> None:
     for loaded in load_models(args.repo, parse_names(args.names)):
         metric = metric_distance_fn(MetricModel.from_loaded(loaded), frames.images)
         cells = [spearman_scores(metric, fn, len(frames.images), sets) for fn in truths.values()]
-        scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
-        print(f"| {loaded.manifest.name}:{loaded.manifest.version} | " + " | ".join(scores) + " |")
+        print(f"| {loaded.manifest.name}:{loaded.manifest.version} | " + " | ".join(map(cell, cells)) + " |")
     if args.point_norms:
         point_norm_table(args, frames, sets, truth, table["16 points spread evenly along the arm"])
+
+
+def served_distance(diff: torch.Tensor, delta: float, reduction: Reduction) -> torch.Tensor:
+    """The reward's own distance (metric.reward), of latent differences [N, D]."""
+    return distance(diff, torch.zeros_like(diff[0]), delta, reduction)
+
+
+def cell(scores: dict[str, float]) -> str:
+    return f"{scores['pairs']:.3f} / {scores['goals']:.3f} / {scores['local']:.3f}"
 
 
 def reduced_distance(emb: torch.Tensor, reduce: Callable[[torch.Tensor], torch.Tensor]) -> DistanceFn:
@@ -165,16 +175,11 @@ def point_norm_table(
             continue
         emb = embed(loaded.encoder, frames.images).double()
         m = loaded.manifest
-        served = metric_distance_fn(
-            MetricModel(loaded.encoder, m.huber_delta, m.reward_reduction), frames.images
-        )
+        served = partial(served_distance, delta=m.huber_delta, reduction=m.reward_reduction)
         for name, reduce in REDUCTIONS.items():
-            metric = served if reduce is None else reduced_distance(emb, reduce)
+            metric = reduced_distance(emb, reduce or served)
             cells = [spearman_scores(metric, t, len(frames.images), sets) for t in (tip, arm)]
-            scores = [f"{c['pairs']:.3f} / {c['goals']:.3f} / {c['local']:.3f}" for c in cells]
-            print(
-                f"| {loaded.manifest.name}:{loaded.manifest.version} | {name} | " + " | ".join(scores) + " |"
-            )
+            print(f"| {m.name}:{m.version} | {name} | " + " | ".join(map(cell, cells)) + " |")
 
 
 if __name__ == "__main__":
