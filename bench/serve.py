@@ -32,6 +32,7 @@ import tempfile
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -135,42 +136,36 @@ class Ceiling:
 
 
 def interleaved(
-    ceiling: Ceiling,
-    path: str,
-    precision: str,
-    batch: int,
-    call: Callable[[], Any] | Callable[[], Row],
-    cfg: Config,
-    splits: list[Split] | None = None,
-    port: int = 0,
-    timed: bool = False,
-) -> Row:
-    """`repeats` x (the ceiling, then the row); ratios against the ceiling measured just before.
+    ceiling: Ceiling, precision: str, batch: int, repeat: Callable[[], Row], cfg: Config
+) -> tuple[list[Row], list[Row]]:
+    """`repeats` x (the ceiling, then one `repeat` of the row): (the row's repeats, the ceilings).
 
-    With `splits`, the server's /metrics are scraped around each repeat's timed calls (after its
-    warm-up), and the split of those calls' time is appended. With `timed`, `call` measures a
-    whole repeat itself and returns its Row (the pipelined rows).
+    Each repeat's ratio is over the ceiling measured just before it, at the same batch and precision.
     """
     rows, ceilings = [], []
-    server: Sums = {}
     for _ in range(cfg.repeats):
         ceilings.append(ceiling.measure(precision, batch))
-        if timed:
-            row = call()
-            assert isinstance(row, Row)
-        elif splits is None:
-            row = measure(path, precision, batch, call, cfg.seconds)
-        else:
-            for _ in range(3):
-                call()
-            before = scrape(port)
-            row = measure(path, precision, batch, call, cfg.seconds, warmup=0)
-            accumulate(server, before, scrape(port))
+        row = repeat()
         row.ratio = row.images_per_s / ceilings[-1].images_per_s
         rows.append(row)
-    if splits is not None:
-        splits.append(split_of(path, precision, batch, server, rows, ceilings, model="bench"))
-    return median_row(rows, ceilings)
+    return rows, ceilings
+
+
+def scraped(
+    path: str, precision: str, batch: int, call: Callable[[], Any], cfg: Config, port: int, server: Sums
+) -> Callable[[], Row]:
+    """One repeat of sequential calls with the server's /metrics scraped around the timed ones
+    (after their warm-up); the change is added to `server`, for the split of where the time goes."""
+
+    def repeat() -> Row:
+        for _ in range(3):
+            call()
+        before = scrape(port)
+        row = measure(path, precision, batch, call, cfg.seconds, warmup=0)
+        accumulate(server, before, scrape(port))
+        return row
+
+    return repeat
 
 
 def bf16_error(repo: Path, cfg: Config) -> dict[str, float]:
@@ -207,8 +202,17 @@ def path_rows(
         for path in paths:
             call, close = zenoh_calls(session, images) if path == "zenoh" else http_calls(port, path, images)
             try:
-                ours = splits if path in ("zenoh", "http-npy") else None
-                rows.append(interleaved(ceiling, path, precision, batch, call, cfg, ours, port))
+                server: Sums = {}
+                split = splits is not None and path in ("zenoh", "http-npy")
+                repeat = (
+                    scraped(path, precision, batch, call, cfg, port, server)
+                    if split
+                    else partial(measure, path, precision, batch, call, cfg.seconds)
+                )
+                reps, ceilings = interleaved(ceiling, precision, batch, repeat, cfg)
+                if splits is not None and split:
+                    splits.append(split_of(path, precision, batch, server, reps, ceilings, model="bench"))
+                rows.append(median_row(reps, ceilings))
             finally:
                 close()
             # Binary bodies only: the concurrent load generators send npy (LitServe's wrapped in JSON).
@@ -234,7 +238,7 @@ def pipelined(
             lat, elapsed = concurrent_http(port, path, images, cfg.inflight, cfg.seconds)
         return summarize(name, precision, batch, lat, elapsed)
 
-    return interleaved(ceiling, name, precision, batch, repeat, cfg, timed=True)
+    return median_row(*interleaved(ceiling, precision, batch, repeat, cfg))
 
 
 def run(cfg: Config) -> dict[str, Any]:
