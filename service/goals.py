@@ -147,7 +147,9 @@ class GoalStore:
             return sorted(self._goals.values(), key=lambda g: g.goal_id)
 
     def __len__(self) -> int:
-        return len(self.all())
+        with self._lock:
+            self._sync()
+            return len(self._goals)
 
     def put(self, goal_id: str, image: np.ndarray) -> Goal:
         """Store (or replace) a goal image; returns it with its new revision."""
