@@ -139,6 +139,40 @@ def test_join_state_feeds_the_start_state_to_the_dynamics(reacher: Path) -> None
     assert model.dynamics[0].weight.shape[1] == model.encoder_config.latent_dim + 2 + 4
 
 
+def test_plan_points_keep_k_whole_points_per_segment_and_ignore_the_rest() -> None:
+    torch.manual_seed(0)
+    model = DPN(tiny(plan_points=3), action_dim=2, horizon=1)
+    n_points = model.encoder_config.latent_dim // 2
+    weight = model.point_weights(64, torch.device("cpu"))
+    assert weight is not None and weight.shape == (64, 2 * n_points)
+    assert torch.equal(weight[:, 0::2], weight[:, 1::2])  # x and y of a point go together
+    assert torch.equal((weight[:, 0::2] > 0).sum(dim=1), torch.full((64,), 3))
+    assert weight.unique().tolist() == pytest.approx([0.0, n_points / 3])
+    assert len({tuple(row.tolist()) for row in weight}) > 1  # drawn per segment, not once per batch
+    # A dropped point's goal position cannot move the plan; a kept one's does.
+    gen = torch.Generator().manual_seed(1)
+    x_start, x_goal = (
+        torch.randn(64, 2 * n_points, generator=gen),
+        torch.randn(64, 2 * n_points, generator=gen),
+    )
+    state, z0 = torch.randn(64, 4, generator=gen), torch.zeros(64, 1, 2)
+    plan = model.plan(x_start, x_goal, z0, create_graph=False, state=state, weight=weight).z
+    moved = x_goal + (weight == 0) * 3.0
+    assert torch.equal(model.plan(x_start, moved, z0, create_graph=False, state=state, weight=weight).z, plan)
+    moved = x_goal + (weight > 0) * 3.0
+    assert not torch.allclose(
+        model.plan(x_start, moved, z0, create_graph=False, state=state, weight=weight).z, plan
+    )
+    for k in (0, n_points):
+        assert DPN(tiny(plan_points=k), action_dim=2, horizon=1).point_weights(4, torch.device("cpu")) is None
+    with pytest.raises(ValueError, match="plan_points"):
+        DPN(
+            tiny(plan_points=2, encoder=dataclasses.replace(tiny().encoder, head_dim=6)),
+            action_dim=2,
+            horizon=1,
+        )
+
+
 PLANNER_CASES = [
     {},  # the tiny preset: relu, residual g, join_state, clipped planner gradients, zero start
     {"mlp_activation": "silu", "plan_init": "posterior", "horizon": 3},
@@ -147,6 +181,7 @@ PLANNER_CASES = [
     # A clip this small binds for some segments and not others (planner gradients start near 0.01).
     {"planner_grad_clip": 0.012, "mlp_activation": "silu", "horizon": 2},
     {"n_plan_steps": 0, "plan_init": "posterior"},
+    {"plan_points": 3, "horizon": 2},  # the planner's loss on 3 random points of the goal
 ]
 
 
@@ -203,7 +238,10 @@ def test_explicit_planner_matches_autograd_in_float64(changes: dict[str, object]
     results = []
     for model in (fast, reference):
         x_start, x_goal, z0, state = (t.clone().requires_grad_(True) for t in inputs)
-        plan = model.plan(x_start, x_goal, z0, create_graph=True, state=state)
+        torch.manual_seed(3)  # the same points for both when plan_points is set
+        weight = model.point_weights(b, x_start.device)
+        weight = None if weight is None else weight.double()
+        plan = model.plan(x_start, x_goal, z0, create_graph=True, state=state, weight=weight)
         wrt = [x_start, x_goal, z0, state, *model.dynamics.parameters(), model.alphas]
         grads = torch.autograd.grad((plan.z * weights).sum(), wrt, allow_unused=True)
         results.append((plan, grads))

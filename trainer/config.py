@@ -97,6 +97,8 @@ class TrainConfig:
     """Size of that joint state (set from the dataset when join_state is on)."""
     huber_delta: float = 0.85
     """Huber delta of the planning loss and of the served reward (the paper: 0.85)."""
+    plan_points: int = 0
+    """Feature points of the goal the planner's loss sees per training segment, drawn at random (0: all; the paper)."""
 
     vae_beta: float = 1.0
     """VAE baseline: weight of its KL term."""

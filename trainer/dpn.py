@@ -67,6 +67,8 @@ class DPN(Method):
         super().__init__()
         if config.latent_action_dim < 1 or config.n_plan_steps < 0 or config.decoder_std <= 0:
             raise ValueError("latent_action_dim >= 1, n_plan_steps >= 0 and decoder_std > 0 are required")
+        if config.plan_points and (config.encoder.kind != "conv_softargmax" or config.encoder.head_dim):
+            raise ValueError("plan_points needs a latent of feature points (conv_softargmax, head_dim 0)")
         self.config = config
         self.encoder_config = config.encoder
         self.encoder = build_encoder(config.encoder)
@@ -107,12 +109,42 @@ class DPN(Method):
             x = x + step if self.config.residual_dynamics else step
         return x
 
-    def plan_loss(self, x_start: Tensor, x_goal: Tensor, z: Tensor, state: Tensor | None = None) -> Tensor:
-        """L_plan per segment [B]: Huber over the latent dimensions, summed as the reward sums it."""
-        return huber(self.rollout(x_start, z, state) - x_goal, self.config.huber_delta).sum(dim=-1)
+    def plan_loss(
+        self,
+        x_start: Tensor,
+        x_goal: Tensor,
+        z: Tensor,
+        state: Tensor | None = None,
+        weight: Tensor | None = None,
+    ) -> Tensor:
+        """L_plan per segment [B]: Huber over the latent dimensions, summed as the reward sums it
+        (with `weight` [B, X], each dimension's Huber term times its weight: see `point_weights`)."""
+        per_dim = huber(self.rollout(x_start, z, state) - x_goal, self.config.huber_delta)
+        return (per_dim if weight is None else per_dim * weight).sum(dim=-1)
+
+    def point_weights(self, batch_size: int, device: torch.device) -> Tensor | None:
+        """Per segment, `plan_points` feature points drawn at random, weighted P / k, the others 0.
+
+        The planner then has to recover the actions from the goal's position of those few points
+        alone, so every point is pushed to where one point says most about both joints (with
+        join_state: the forearm, and most of all the fingertip); the P / k keeps L_plan's expectation
+        the full sum. None (all points, weight 1) when plan_points is 0 or covers every point.
+        """
+        n_points, k = self.encoder_config.latent_dim // 2, self.config.plan_points
+        if k <= 0 or k >= n_points:
+            return None
+        kept = torch.rand(batch_size, n_points, device=device).argsort(dim=1)[:, :k]
+        weight = torch.zeros(batch_size, n_points, device=device).scatter_(1, kept, n_points / k)
+        return weight.repeat_interleave(2, dim=1)  # the latent is x0, y0, x1, y1, ...
 
     def plan(
-        self, x_start: Tensor, x_goal: Tensor, z0: Tensor, create_graph: bool, state: Tensor | None = None
+        self,
+        x_start: Tensor,
+        x_goal: Tensor,
+        z0: Tensor,
+        create_graph: bool,
+        state: Tensor | None = None,
+        weight: Tensor | None = None,
     ) -> Plan:
         """n_p gradient steps on z'; with create_graph the steps stay differentiable (second order).
 
@@ -126,21 +158,27 @@ class DPN(Method):
         if self.state_dim and state is None:
             raise ValueError("join_state: plan needs the start state")
         if self.autograd_planner:
-            return self.plan_autograd(x_start, x_goal, z0, create_graph, state)
+            return self.plan_autograd(x_start, x_goal, z0, create_graph, state, weight)
         if not create_graph:
             with torch.no_grad():
-                return self._plan(x_start, x_goal, z0, state)
-        return self._plan(x_start, x_goal, z0, state)
+                return self._plan(x_start, x_goal, z0, state, weight)
+        return self._plan(x_start, x_goal, z0, state, weight)
 
     def plan_autograd(
-        self, x_start: Tensor, x_goal: Tensor, z0: Tensor, create_graph: bool, state: Tensor | None = None
+        self,
+        x_start: Tensor,
+        x_goal: Tensor,
+        z0: Tensor,
+        create_graph: bool,
+        state: Tensor | None = None,
+        weight: Tensor | None = None,
     ) -> Plan:
         """The planner as Algorithm 1 writes it, gradients from autograd: the definition `plan` follows."""
         clip = self.config.planner_grad_clip
         z = z0 if z0.requires_grad else z0.detach().requires_grad_(True)
         loss_before: Tensor | None = None
         for i in range(self.config.n_plan_steps):
-            per_segment = self.plan_loss(x_start, x_goal, z, state)
+            per_segment = self.plan_loss(x_start, x_goal, z, state, weight)
             if loss_before is None:
                 loss_before = per_segment.detach().mean()
             # Summing over the batch keeps each segment's gradient its own: segments do not interact.
@@ -152,13 +190,20 @@ class DPN(Method):
             if not create_graph:
                 z = z.detach().requires_grad_(True)
         with torch.no_grad():
-            loss_after = self.plan_loss(x_start, x_goal, z, state).mean()
+            loss_after = self.plan_loss(x_start, x_goal, z, state, weight).mean()
         if loss_before is None:
             loss_before = loss_after
         return Plan(z=z, loss_before=loss_before, loss_after=loss_after)
 
-    def _plan(self, x_start: Tensor, x_goal: Tensor, z0: Tensor, state: Tensor | None) -> Plan:
+    def _plan(
+        self, x_start: Tensor, x_goal: Tensor, z0: Tensor, state: Tensor | None, weight: Tensor | None
+    ) -> Plan:
         cfg, clip = self.config, self.config.planner_grad_clip
+
+        def loss_of(diff: Tensor) -> Tensor:
+            per_dim = huber(diff, cfg.huber_delta)
+            return (per_dim if weight is None else per_dim * weight).sum(dim=-1).mean()
+
         g = self._fixed_parts(x_start, x_goal, state, z0.shape[1])
         b, h, z_dim = z0.shape
         z = z0.reshape(b, h * z_dim)  # [B, H*Z]: step j's latent action is columns j*Z..(j+1)*Z
@@ -167,8 +212,8 @@ class DPN(Method):
             diff, pres = self._goal_residual(z, g, z_dim)
             if loss_before is None:
                 with torch.no_grad():
-                    loss_before = huber(diff, cfg.huber_delta).sum(dim=-1).mean()
-            grad = self._plan_grad(diff, pres, g)
+                    loss_before = loss_of(diff)
+            grad = self._plan_grad(diff, pres, g, weight)
             if clip > 0:
                 # alpha * min(1, clip / |grad|) per segment: clamping the norm at clip is the same min.
                 step = (alpha * clip) / grad.norm(dim=1).clamp_min(clip)
@@ -177,7 +222,7 @@ class DPN(Method):
                 z = z - alpha * grad
         with torch.no_grad():
             diff, _ = self._goal_residual(z, g, z_dim)
-            loss_after = huber(diff, cfg.huber_delta).sum(dim=-1).mean()
+            loss_after = loss_of(diff)
         before = loss_after if loss_before is None else loss_before
         return Plan(z=z.reshape(b, h, z_dim), loss_before=before, loss_after=loss_after)
 
@@ -223,9 +268,11 @@ class DPN(Method):
             x = torch.addmm(x + base if self.config.residual_dynamics else base, act(pre), g.w_out_t)
         return x, pres
 
-    def _plan_grad(self, diff: Tensor, pres: list[Tensor], g: _Fixed) -> Tensor:
+    def _plan_grad(self, diff: Tensor, pres: list[Tensor], g: _Fixed, weight: Tensor | None) -> Tensor:
         """dL_plan/dz [B, H*Z], L_plan summed over the batch: each segment's gradient stays its own."""
         grad_x = diff.clamp(-self.config.huber_delta, self.config.huber_delta)  # Huber'(x_hat - x_g)
+        if weight is not None:
+            grad_x = grad_x * weight
         grads: list[Tensor] = []
         for j in reversed(range(len(pres))):
             grad_pre = (grad_x @ g.w_out) * self._activation_slope(pres[j])
@@ -268,7 +315,8 @@ class DPN(Method):
             z0 = torch.randn_like(mean)
         else:
             z0 = torch.zeros_like(mean)
-        plan = self.plan(x_start, x_goal, z0, create_graph=True, state=batch.state_start)
+        weight = self.point_weights(z0.shape[0], z0.device)
+        plan = self.plan(x_start, x_goal, z0, create_graph=True, state=batch.state_start, weight=weight)
         predicted = self.decoder(plan.z)
         nll = self.action_nll(batch.actions, predicted).mean()
         loss = nll + self.config.beta * kl
