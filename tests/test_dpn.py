@@ -165,6 +165,10 @@ def test_plan_points_keep_k_whole_points_per_segment_and_ignore_the_rest() -> No
     )
     for k in (0, n_points):
         assert DPN(tiny(plan_points=k), action_dim=2, horizon=1).point_weights(4, torch.device("cpu")) is None
+    scheduled = DPN(tiny(plan_points=3, plan_points_from=5), action_dim=2, horizon=1)
+    for step, on in ((0, False), (4, False), (5, True), (9, True)):
+        scheduled.set_step(step)
+        assert (scheduled.point_weights(4, torch.device("cpu")) is not None) == on, step
     with pytest.raises(ValueError, match="plan_points"):
         DPN(
             tiny(plan_points=2, encoder=dataclasses.replace(tiny().encoder, head_dim=6)),

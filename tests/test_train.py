@@ -119,6 +119,31 @@ def test_resume_refuses_changed_options(
     assert "lr" in capsys.readouterr().err
 
 
+def test_resume_into_a_schedule_that_starts_after_the_saved_step(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A finished run resumed as the first part of a curriculum equals the curriculum run straight."""
+    schedule = ["--plan-points", "2", "--plan-points-from", "10", "--seed", "3"]
+    assert main(run(reacher, tmp_path / "straight", "--steps", "20", *schedule)) == 0
+    assert main(run(reacher, tmp_path / "split", "--steps", "10", "--seed", "3")) == 0
+    assert main(run(reacher, tmp_path / "split", "--steps", "20", "--resume", *schedule)) == 0
+    a = load_file(str(tmp_path / "straight" / "run" / STATE_TENSORS))
+    b = load_file(str(tmp_path / "split" / "run" / STATE_TENSORS))
+    for key in a:
+        if key.startswith(("model.", "optim.")):
+            assert torch.equal(a[key], b[key]), key
+    # ... and the schedule took effect from step 10: the plain 20 steps end elsewhere.
+    assert main(run(reacher, tmp_path / "plain", "--steps", "20", "--seed", "3")) == 0
+    plain = load_file(str(tmp_path / "plain" / "run" / STATE_TENSORS))
+    assert any(not torch.equal(plain[k], b[k]) for k in plain if k.startswith("model."))
+    # A schedule that would have started before the saved step would rewrite the past: refused.
+    assert main(run(reacher, tmp_path / "late", "--steps", "10", "--seed", "3")) == 0
+    capsys.readouterr()
+    late = ["--steps", "20", "--resume", "--plan-points", "2", "--plan-points-from", "5", "--seed", "3"]
+    assert main(run(reacher, tmp_path / "late", *late)) == 2
+    assert "plan_points" in capsys.readouterr().err
+
+
 def test_init_from_starts_from_another_runs_weights(reacher: Path, tmp_path: Path) -> None:
     """A curriculum step: H = 2 from an H = 1 run's weights, with a fresh optimiser and step count."""
     assert main(run(reacher, tmp_path / "first", "--steps", "10")) == 0

@@ -99,6 +99,8 @@ class TrainConfig:
     """Huber delta of the planning loss and of the served reward (the paper: 0.85)."""
     plan_points: int = 0
     """Feature points of the goal the planner's loss sees per training segment, drawn at random (0: all; the paper)."""
+    plan_points_from: int = 0
+    """Training step from which `plan_points` applies; all points before it (0: from the start)."""
 
     vae_beta: float = 1.0
     """VAE baseline: weight of its KL term."""

@@ -92,6 +92,7 @@ class DPN(Method):
         self.alphas = nn.Parameter(
             torch.full((config.n_plan_steps,), float(config.alpha_init)), requires_grad=config.learn_alpha
         )
+        self.step = 0  # the training step about to run (`set_step`), for plan_points_from
 
     # -- the model ---------------------------------------------------------------------------------
 
@@ -128,10 +129,11 @@ class DPN(Method):
         The planner then has to recover the actions from the goal's position of those few points
         alone, so every point is pushed to where one point says most about both joints (with
         join_state: the forearm, and most of all the fingertip); the P / k keeps L_plan's expectation
-        the full sum. None (all points, weight 1) when plan_points is 0 or covers every point.
+        the full sum. None (all points, weight 1) when plan_points is 0 or covers every point, and
+        before step `plan_points_from`.
         """
         n_points, k = self.encoder_config.latent_dim // 2, self.config.plan_points
-        if k <= 0 or k >= n_points:
+        if k <= 0 or k >= n_points or self.step < self.config.plan_points_from:
             return None
         kept = torch.rand(batch_size, n_points, device=device).argsort(dim=1)[:, :k]
         weight = torch.zeros(batch_size, n_points, device=device).scatter_(1, kept, n_points / k)
@@ -359,6 +361,9 @@ class DPN(Method):
             metrics[f"action_mse_noplan_d{i}"] = float(err_unplanned[i])
             metrics[f"summed_action_mse_d{i}"] = float(err_summed[i])
         return metrics
+
+    def set_step(self, step: int) -> None:
+        self.step = step
 
     def alpha_values(self) -> list[float]:
         return [float(a) for a in self.alphas.detach().cpu()]

@@ -64,6 +64,9 @@ class Method(nn.Module):
         """Held-out metrics; called under torch.no_grad() (a method that needs grads enables them itself)."""
         raise NotImplementedError
 
+    def set_step(self, step: int) -> None:
+        """Told the index of the training step about to run, for a loss that follows a schedule (default: none)."""
+
 
 MethodFactory = Callable[["TrainConfig", int, int], Method]
 

@@ -30,10 +30,19 @@ RESUME_FREE_FIELDS = {
     *("steps", "resume", "init_from", "device", "threads", "nproc", "repo", "name", "out"),
     *("val_every", "log_every", "save_every", "floor_warn_fraction"),
 }
+# A schedule that starts at a step: (what it sets, the step it starts at). Its fields may differ on
+# --resume while neither run's schedule has started by the saved step, as the steps so far are then
+# the same under both (this turns a finished run into the first part of a curriculum).
+SCHEDULES = (("plan_points", "plan_points_from"),)
 
 
 class UsageError(Exception):
     """Bad input to `dpn train`: printed as one line, exit code 2."""
+
+
+def _idle_until(step: int, config: dict[str, Any], defaults: dict[str, Any], value: str, start: str) -> bool:
+    """Whether a schedule (`value` set from step `start` on) had no effect on steps 0 .. step-1."""
+    return not config.get(value, defaults[value]) or int(config.get(start, defaults[start])) >= step
 
 
 def config_dict(config: TrainConfig) -> dict[str, Any]:
@@ -149,11 +158,16 @@ def load_state(
     saved, current = meta["config"], config_dict(config)
     # An option added after the run was saved did not exist then: the run had its default.
     defaults = config_dict(TrainConfig())
-    differs = sorted(
+    differs = {
         k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k, defaults.get(k)) != current[k]
-    )
+    }
+    for fields in SCHEDULES:
+        if all(_idle_until(int(meta["step"]), cfg, defaults, *fields) for cfg in (saved, current)):
+            differs -= set(fields)
     if differs:
-        raise UsageError(f"--resume: options differ from the saved run in {differs}; pass the same ones")
+        raise UsageError(
+            f"--resume: options differ from the saved run in {sorted(differs)}; pass the same ones"
+        )
     if int(meta.get("world_size", 1)) != world_size:
         raise UsageError(
             f"--nproc: the saved run trained on {meta.get('world_size', 1)} processes, this one has {world_size}"

@@ -81,6 +81,10 @@ def check_config(config: TrainConfig) -> None:
     ):
         if getattr(config, field) < 1:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
+    if config.plan_points < 0 or config.plan_points_from < 0:
+        raise UsageError(
+            f"--plan-points and --plan-points-from: must be >= 0, got {config.plan_points}, {config.plan_points_from}"
+        )
     if config.lr <= 0:
         raise UsageError(f"--lr: must be > 0, got {config.lr}")
     if config.huber_delta <= 0:
@@ -254,6 +258,7 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
     )  # fmt: skip
     while step < config.steps:
         batch = to_batch(sampler.sample(config.batch_size, rng), device)
+        method.set_step(step)
         loss, terms = loss_fn(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
