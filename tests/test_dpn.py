@@ -169,6 +169,27 @@ def test_plan_points_keep_k_whole_points_per_segment_and_ignore_the_rest() -> No
     for step, on in ((0, False), (4, False), (5, True), (9, True)):
         scheduled.set_step(step)
         assert (scheduled.point_weights(4, torch.device("cpu")) is not None) == on, step
+
+
+def test_plan_points_gate_opens_at_the_first_validation_that_learned_every_action() -> None:
+    gated = DPN(tiny(plan_points=3, plan_points_from=10, plan_points_gate=0.1), action_dim=2, horizon=1)
+    gated.set_step(50)
+    assert gated.point_weights(4, torch.device("cpu")) is None and gated.schedule_state() == {}
+    learned = {"action_mse_d0_over_floor": 0.05, "action_mse_d1_over_floor": 0.1}
+    assert gated.after_validation(5, learned) is None  # before plan_points_from
+    assert gated.after_validation(20, {**learned, "action_mse_d1_over_floor": 0.3}) is None  # elbow not yet
+    assert gated.point_weights(4, torch.device("cpu")) is None
+    assert "plan_points 3" in (gated.after_validation(30, learned) or "")
+    assert gated.after_validation(40, learned) is None  # opens once
+    gated.set_step(30)
+    assert gated.point_weights(4, torch.device("cpu")) is not None
+    assert gated.schedule_state() == {"plan_points_start": 30}
+    resumed = DPN(tiny(plan_points=3, plan_points_from=10, plan_points_gate=0.1), action_dim=2, horizon=1)
+    resumed.load_schedule_state(gated.schedule_state())
+    resumed.set_step(29)
+    assert resumed.point_weights(4, torch.device("cpu")) is None
+    resumed.set_step(30)
+    assert resumed.point_weights(4, torch.device("cpu")) is not None
     with pytest.raises(ValueError, match="plan_points"):
         DPN(
             tiny(plan_points=2, encoder=dataclasses.replace(tiny().encoder, head_dim=6)),

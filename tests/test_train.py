@@ -144,6 +144,30 @@ def test_resume_into_a_schedule_that_starts_after_the_saved_step(
     assert "plan_points" in capsys.readouterr().err
 
 
+def test_plan_points_gate_starts_the_schedule_where_a_validation_passes_it(
+    reacher: Path, tmp_path: Path
+) -> None:
+    """An always-open gate at validation 10 is plan_points from step 10; the open step survives --resume."""
+    points = ["--plan-points", "2", "--seed", "3", "--save-every", "5"]
+    assert main(run(reacher, tmp_path / "fixed", "--steps", "20", "--plan-points-from", "10", *points)) == 0
+    gated = [*points, "--plan-points-gate", "100"]
+    assert main(run(reacher, tmp_path / "gated", "--steps", "20", *gated)) == 0
+    assert main(run(reacher, tmp_path / "split", "--steps", "15", *gated)) == 0
+    assert json.loads((tmp_path / "split" / "run" / STATE_JSON).read_text())["schedule"] == {
+        "plan_points_start": 10
+    }
+    assert main(run(reacher, tmp_path / "split", "--steps", "20", "--resume", *gated)) == 0
+    fixed = load_file(str(tmp_path / "fixed" / "run" / STATE_TENSORS))
+    for other in ("gated", "split"):
+        state = load_file(str(tmp_path / other / "run" / STATE_TENSORS))
+        assert all(torch.equal(fixed[k], state[k]) for k in fixed if k.startswith("model.")), other
+    # A gate no validation passes leaves the plain run.
+    assert main(run(reacher, tmp_path / "shut", "--steps", "20", *points, "--plan-points-gate", "1e-9")) == 0
+    assert main(run(reacher, tmp_path / "plain", "--steps", "20", "--seed", "3", "--save-every", "5")) == 0
+    shut, plain = (load_file(str(tmp_path / d / "run" / STATE_TENSORS)) for d in ("shut", "plain"))
+    assert all(torch.equal(shut[k], plain[k]) for k in plain if k.startswith("model."))
+
+
 def test_init_from_starts_from_another_runs_weights(reacher: Path, tmp_path: Path) -> None:
     """A curriculum step: H = 2 from an H = 1 run's weights, with a fresh optimiser and step count."""
     assert main(run(reacher, tmp_path / "first", "--steps", "10")) == 0

@@ -101,6 +101,8 @@ class TrainConfig:
     """Feature points of the goal the planner's loss sees per training segment, drawn at random (0: all; the paper)."""
     plan_points_from: int = 0
     """Training step from which `plan_points` applies; all points before it (0: from the start)."""
+    plan_points_gate: float = 0.0
+    """Start `plan_points` at the first validation from `plan_points_from` on with action MSE / floor <= this in every dim (0: no gate)."""
 
     vae_beta: float = 1.0
     """VAE baseline: weight of its KL term."""

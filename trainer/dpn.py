@@ -92,7 +92,9 @@ class DPN(Method):
         self.alphas = nn.Parameter(
             torch.full((config.n_plan_steps,), float(config.alpha_init)), requires_grad=config.learn_alpha
         )
-        self.step = 0  # the training step about to run (`set_step`), for plan_points_from
+        self.step = 0  # the training step about to run (`set_step`)
+        # The step plan_points starts at; with a gate, unknown (None) until a validation opens it.
+        self.plan_points_start = None if config.plan_points_gate > 0 else config.plan_points_from
 
     # -- the model ---------------------------------------------------------------------------------
 
@@ -130,10 +132,10 @@ class DPN(Method):
         alone, so every point is pushed to where one point says most about both joints (with
         join_state: the forearm, and most of all the fingertip); the P / k keeps L_plan's expectation
         the full sum. None (all points, weight 1) when plan_points is 0 or covers every point, and
-        before step `plan_points_from`.
+        before step `plan_points_from` or, with `plan_points_gate`, before a validation opened it.
         """
         n_points, k = self.encoder_config.latent_dim // 2, self.config.plan_points
-        if k <= 0 or k >= n_points or self.step < self.config.plan_points_from:
+        if k <= 0 or k >= n_points or self.plan_points_start is None or self.step < self.plan_points_start:
             return None
         kept = torch.rand(batch_size, n_points, device=device).argsort(dim=1)[:, :k]
         weight = torch.zeros(batch_size, n_points, device=device).scatter_(1, kept, n_points / k)
@@ -364,6 +366,27 @@ class DPN(Method):
 
     def set_step(self, step: int) -> None:
         self.step = step
+
+    def after_validation(self, step: int, metrics: dict[str, float]) -> str | None:
+        # From scratch, few points push every point to the upper arm before the elbow is learned
+        # (docs/method.md, finding 21): the gate waits until the planner recovers every action.
+        gate = self.config.plan_points_gate
+        if gate <= 0 or not self.config.plan_points or self.plan_points_start is not None:
+            return None
+        ratios = [metrics[f"action_mse_d{i}_over_floor"] for i in range(self.action_dim)]
+        if step < self.config.plan_points_from or max(ratios) > gate:
+            return None
+        self.plan_points_start = step
+        return f"step {step}: action MSE / floor {max(ratios):.3f} <= {gate} in every dim: plan_points {self.config.plan_points} from here on"
+
+    def schedule_state(self) -> dict[str, int]:
+        if self.config.plan_points_gate > 0 and self.plan_points_start is not None:
+            return {"plan_points_start": self.plan_points_start}
+        return {}
+
+    def load_schedule_state(self, state: dict[str, int]) -> None:
+        if "plan_points_start" in state:
+            self.plan_points_start = int(state["plan_points_start"])
 
     def alpha_values(self) -> list[float]:
         return [float(a) for a in self.alphas.detach().cpu()]

@@ -67,6 +67,17 @@ class Method(nn.Module):
     def set_step(self, step: int) -> None:
         """Told the index of the training step about to run, for a loss that follows a schedule (default: none)."""
 
+    def after_validation(self, step: int, metrics: dict[str, float]) -> str | None:
+        """Told each validation's metrics (with the `_over_floor` keys), e.g. to open a gated schedule; a line to log."""
+        return None
+
+    def schedule_state(self) -> dict[str, int]:
+        """What of the schedule `--resume` must restore (JSON, kept in state.json; default: nothing)."""
+        return {}
+
+    def load_schedule_state(self, state: dict[str, int]) -> None:
+        """Restore `schedule_state` on `--resume` (not on `--init-from`: its schedule starts afresh)."""
+
 
 MethodFactory = Callable[["TrainConfig", int, int], Method]
 

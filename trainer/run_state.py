@@ -30,10 +30,10 @@ RESUME_FREE_FIELDS = {
     *("steps", "resume", "init_from", "device", "threads", "nproc", "repo", "name", "out"),
     *("val_every", "log_every", "save_every", "floor_warn_fraction"),
 }
-# A schedule that starts at a step: (what it sets, the step it starts at). Its fields may differ on
+# A schedule that starts at a step: (what it sets, the step it starts at, what else delays it). Its fields may differ on
 # --resume while neither run's schedule has started by the saved step, as the steps so far are then
 # the same under both (this turns a finished run into the first part of a curriculum).
-SCHEDULES = (("plan_points", "plan_points_from"),)
+SCHEDULES = (("plan_points", "plan_points_from", "plan_points_gate"),)
 
 
 class UsageError(Exception):
@@ -118,6 +118,7 @@ def save_state(
         "config": config_dict(config),
         "param_groups": opt["param_groups"],
         "optim_scalars": scalars,
+        "schedule": method.schedule_state(),
         "numpy_rng": rng.bit_generator.state,
     }
     tmp = run_dir / f"{STATE_TENSORS}.tmp"
@@ -162,7 +163,7 @@ def load_state(
         k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k, defaults.get(k)) != current[k]
     }
     for fields in SCHEDULES:
-        if all(_idle_until(int(meta["step"]), cfg, defaults, *fields) for cfg in (saved, current)):
+        if all(_idle_until(int(meta["step"]), cfg, defaults, *fields[:2]) for cfg in (saved, current)):
             differs -= set(fields)
     if differs:
         raise UsageError(
@@ -181,6 +182,7 @@ def load_state(
     for idx, entry in meta["optim_scalars"].items():
         state[int(idx)].update(entry)
     optimizer.load_state_dict({"state": dict(state), "param_groups": meta["param_groups"]})
+    method.load_schedule_state(meta.get("schedule", {}))
     torch.set_rng_state(tensors["rng.torch"])
     if "rng.cuda" in tensors and torch.cuda.is_available():
         torch.cuda.set_rng_state(tensors["rng.cuda"])

@@ -81,10 +81,9 @@ def check_config(config: TrainConfig) -> None:
     ):
         if getattr(config, field) < 1:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
-    if config.plan_points < 0 or config.plan_points_from < 0:
-        raise UsageError(
-            f"--plan-points and --plan-points-from: must be >= 0, got {config.plan_points}, {config.plan_points_from}"
-        )
+    for field in ("plan_points", "plan_points_from", "plan_points_gate"):
+        if getattr(config, field) < 0:
+            raise UsageError(f"--{field.replace('_', '-')}: must be >= 0, got {getattr(config, field)}")
     if config.lr <= 0:
         raise UsageError(f"--lr: must be > 0, got {config.lr}")
     if config.huber_delta <= 0:
@@ -300,6 +299,9 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
                 bar.write(
                     f"step {step}: val action MSE / floor per dim {', '.join(ratios)}, kl {val.get('kl', 0):.3g}"
                 )
+            message = method.after_validation(step, val)
+            if message:
+                bar.write(message)
             stuck = floor_dims(val)
             if stuck and step >= config.floor_warn_fraction * config.steps and not warned:
                 warned = True
