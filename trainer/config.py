@@ -143,9 +143,11 @@ _PAPER = TrainConfig(
     plan_init="posterior",
 )
 
+# plan_points 8 once both joints are learned: more points on the fingertip, at no cost to the
+# arm's pose or the action loss (docs/method.md, findings 21-23).
 _CPU = TrainConfig(
     preset="cpu",
-    steps=6000,
+    steps=8000,
     encoder=EncoderConfig(
         channels=(32, 32, 32, 32), strides=(2, 2, 1, 1), norm="layer", activation="silu", sharpness=10.0
     ),
@@ -158,6 +160,8 @@ _CPU = TrainConfig(
     alpha_init=0.25,
     planner_grad_clip=25.0,
     plan_init="zero",
+    plan_points=8,
+    plan_points_gate=0.05,
 )
 
 # 1,500 steps: at 600 the first joint was learned by 2 of 4 seeds, at 1,500 by 4 of 4 (~60 CPU s, issue 4).
@@ -165,6 +169,8 @@ _TINY = dataclasses.replace(
     _CPU,
     preset="tiny",
     steps=1500,
+    plan_points=0,  # its gate would not open in 1,500 steps: off, so tests set plan_points themselves
+    plan_points_gate=0.0,
     val_every=500,
     val_segments=128,
     log_every=20,
