@@ -74,6 +74,7 @@ def dpn_serve(repo: Path, cfg: ServerSettings, precision: str, max_batch: int) -
         "--goals-db", str(repo.parent / "goals.sqlite"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
         "--no-zenoh-scouting", "--namespace", "bench", "--log-level", "warning", "--precision", precision,
         "--bf16-tolerance", "1",  # a random-init encoder's flat maps exceed the default (docs/benchmarks.md)
+        "--bf16-min-speedup", "0",  # the bf16 rows measure bf16, even on a CPU where it is the slower
         "--max-batch", str(max_batch), "--max-delay-ms", str(cfg.max_delay_ms),
         "--torch-threads", str(cfg.threads), "--poll-interval-s", "0",
         "--inline-forward" if cfg.inline else "--no-inline-forward",

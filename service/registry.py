@@ -214,6 +214,8 @@ class Registry:
                     "active": state.active is not None and state.active.version == v,
                     "refused": state.refused.get(v),
                     "precision": served.precision if served else None,
+                    "bf16_error": served.bf16_error if served else None,
+                    "bf16_speedup": served.bf16_speedup if served else None,
                     "manifest": manifest,
                 }
             )
@@ -338,7 +340,8 @@ class Registry:
         run(lambda: served.warm_up(max_batch))
         if self.settings.precision == "bf16":
             goals = [g.image for g in self.goals.all()[:16]]
-            run(lambda: served.try_bf16(goals, self.settings.bf16_tolerance))
+            tolerance, speedup = self.settings.bf16_tolerance, self.settings.bf16_min_speedup
+            run(lambda: served.try_bf16(goals, tolerance, speedup))
         return served.embed_goals(self.goals.all(), max_batch, run)
 
     def _refuse(self, state: ModelState, version: int, reason: str, files: tuple[Any, ...] = ()) -> None:

@@ -40,6 +40,7 @@ class ServedVersion:
         self.loaded_at = time.time()
         self._goal_cache: dict[str, tuple[int, np.ndarray]] = {}
         self.bf16_error: float | None = None  # max |bf16 - fp32| on the probe images, if measured
+        self.bf16_speedup: float | None = None  # fp32 time / bf16 time of the probe batch, if measured
         # time.monotonic() of the last request that pinned this version (0: never). A version pinned
         # recently is not unloaded to make room for another pinned one (registry._room_for_pin).
         self.last_pinned = 0.0
@@ -66,8 +67,9 @@ class ServedVersion:
             if not np.isfinite(out).all():
                 raise CheckpointError("warm-up output holds NaN or infinity")
 
-    def try_bf16(self, goal_images: list[np.ndarray], tolerance: float) -> None:
-        """Serve in bf16 only if the embeddings of probe images (and goals) stay within `tolerance`."""
+    def try_bf16(self, goal_images: list[np.ndarray], tolerance: float, min_speedup: float = 0.0) -> None:
+        """Serve in bf16 only if the embeddings of probe images (and goals) stay within `tolerance`
+        and bf16 runs the probe batch at least `min_speedup` times as fast as fp32 (0: no timing)."""
         size = self.image_size
         probes = [np.zeros((1, size, size, 3), np.uint8), bf16_probe_images(size)]
         fitting = [g for g in goal_images if g.shape[:2] == (size, size)]
@@ -75,10 +77,8 @@ class ServedVersion:
             probes.append(np.stack(fitting))
         batch = np.concatenate(probes)
         error = float(np.abs(self.forward(batch, "bf16") - self.forward(batch, "fp32")).max())
-        if np.isfinite(error) and error <= tolerance:
-            self.precision = "bf16"
-            log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", self.name, self.version, error)
-        else:
+        self.bf16_error = error
+        if not (np.isfinite(error) and error <= tolerance):
             log.warning(
                 "%s version %d stays in fp32: bf16 moves its embeddings by %.4f > bf16_tolerance %.4f",
                 self.name,
@@ -86,7 +86,35 @@ class ServedVersion:
                 error,
                 tolerance,
             )
-        self.bf16_error = error
+            return
+        if min_speedup > 0:
+            self.bf16_speedup = self._bf16_speedup(batch)
+            if self.bf16_speedup < min_speedup:
+                # Without AMX or AVX-512 BF16, autocast emulates bf16: 5-9x slower than fp32 on an
+                # AVX2-only CPU (docs/benchmarks.md), the opposite of what the setting is for.
+                log.warning(
+                    "%s version %d stays in fp32: bf16 runs at %.2fx the speed of fp32 on this %s, "
+                    "below bf16_min_speedup %.2f",
+                    self.name,
+                    self.version,
+                    self.bf16_speedup,
+                    self.device.type,
+                    min_speedup,
+                )
+                return
+        self.precision = "bf16"
+        log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", self.name, self.version, error)
+
+    def _bf16_speedup(self, batch: np.ndarray, rounds: int = 3) -> float:
+        """fp32 over bf16 time of one pass on `batch`: the best of `rounds` alternating passes each,
+        after one untimed pass of each (the other passes above already warmed both)."""
+        best = {"fp32": float("inf"), "bf16": float("inf")}
+        for _ in range(rounds):
+            for precision in best:
+                start = time.perf_counter()
+                self.forward(batch, precision)
+                best[precision] = min(best[precision], time.perf_counter() - start)
+        return best["fp32"] / best["bf16"]
 
     def goal_embedding(self, goal: Goal) -> np.ndarray | None:
         cached = self._goal_cache.get(goal.goal_id)

@@ -47,9 +47,11 @@ class Settings(BaseSettings):
     max_inflight: int = Field(default=256, ge=1)
     """Most /v1 inference requests (HTTP) or queries (Zenoh) in progress; more get 503 before their body is read."""
     precision: Literal["fp32", "bf16"] = "fp32"
-    """Forward-pass precision: bf16 autocast (fast on CPUs with AMX) for versions that stay within bf16_tolerance."""
+    """Forward-pass precision: bf16 autocast (fast on CPUs with AMX) for versions that stay within bf16_tolerance and are faster by bf16_min_speedup."""
     bf16_tolerance: float = Field(default=0.08, gt=0)
     """Largest |bf16 - fp32| of any embedding coordinate (in [-1, 1]) on the probe images for a version to run in bf16 (trained encoders measure 0.02-0.06; docs/benchmarks.md)."""
+    bf16_min_speedup: float = Field(default=1.1, ge=0)
+    """Least fp32/bf16 speed ratio, timed on the probe images at load, for a version to run in bf16 (0: accuracy only); CPUs without native bf16 run it 5-9x slower."""
     keep_versions: int = Field(default=2, ge=1)
     """Versions kept loaded per model (the active one included), for instant rollback and pinned requests."""
     pin_idle_s: float = Field(default=30.0, ge=0)

@@ -80,6 +80,12 @@ class VersionInfo(BaseModel):
     active: bool
     refused: str | None = Field(description="why it was refused at its last load, if it was")
     precision: str | None = Field(default=None, description="fp32 or bf16 (autocast), when loaded")
+    bf16_error: float | None = Field(
+        default=None, description="max |bf16 - fp32| on the probe images, if checked"
+    )
+    bf16_speedup: float | None = Field(
+        default=None, description="fp32 time / bf16 time on the probe images, if timed"
+    )
     manifest: dict[str, Any] | None = Field(
         description="its manifest.json: verified when loaded, else as read from the repository (null if refused)"
     )
