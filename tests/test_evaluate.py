@@ -121,6 +121,16 @@ def test_reacher_rollouts_reach_the_goal_frame(data: Path, held_out: tuple) -> N
     assert np.abs(t.images[-1].astype(int) - t.goal_image.astype(int)).mean() < 2.0
 
 
+def test_plot_colours_follow_the_method_and_styles_the_model() -> None:
+    methods = ["dpn"] * 6 + ["inverse"] * 3 + ["vae"] * 3 + ["pixel", "control"]
+    styles = eval_plots.line_styles(methods)
+    colour = {m: {c for (c, _), mm in zip(styles, methods, strict=True) if mm == m} for m in methods}
+    assert all(len(c) == 1 for c in colour.values())  # one colour per method ...
+    assert len({c for cs in colour.values() for c in cs}) == 5  # ... and no two methods share one
+    dpn_styles = [s for (_, s), m in zip(styles, methods, strict=True) if m == "dpn"]
+    assert len({str(s) for s in dpn_styles}) == 6  # its six models each get their own line style
+
+
 def test_cli_writes_table_json_and_plot(
     data: Path, repo: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:

@@ -211,15 +211,37 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+LINESTYLES = ("-", "-.", ":", (0, (5, 1)), (0, (3, 1, 1, 1)), (0, (1, 3)))
+
+
+def line_styles(methods: Sequence[str]) -> list[tuple[str, Any]]:
+    """(colour, line style) per curve: one colour per method, in order of first appearance, and
+    the method's models told apart by line style; so a table of 6 DPN seeds beside 3 baseline seeds
+    each stays readable, where matplotlib's 10-colour cycle would give two methods one colour."""
+    colours: dict[str, str] = {}
+    seen: dict[str, int] = {}
+    styles = []
+    for method in methods:
+        colours.setdefault(method, f"C{len(colours) % 10}")
+        styles.append((colours[method], LINESTYLES[seen.get(method, 0) % len(LINESTYLES)]))
+        seen[method] = seen.get(method, 0) + 1
+    return styles
+
+
 def plot_trajectories(
-    curves: Mapping[str, Sequence[np.ndarray]], trajectories: Sequence[Trajectory], path: Path
+    curves: Mapping[str, Sequence[np.ndarray]],
+    trajectories: Sequence[Trajectory],
+    path: Path,
+    methods: Sequence[str] | None = None,
 ) -> None:
-    """One PNG: per trajectory, its start and goal frames above every metric's normalised distance."""
+    """One PNG: per trajectory, its start and goal frames above every metric's normalised distance
+    (`methods`, one per curve: curves of one method share a colour)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    styles = line_styles(list(methods) if methods is not None else list(curves))
     n = max(1, len(trajectories))
     fig, axes = plt.subplots(
         2, n, figsize=(3.6 * n, 6.2), squeeze=False, gridspec_kw={"height_ratios": [1, 2]}
@@ -231,8 +253,8 @@ def plot_trajectories(
         ax = axes[1, i]
         steps = np.arange(len(t.true_distance))
         ax.plot(steps, normalise(t.true_distance), "k--", lw=2, label="true distance")
-        for label, per_traj in curves.items():
-            ax.plot(steps, normalise(per_traj[i]), lw=1.4, label=label)
+        for (label, per_traj), (colour, style) in zip(curves.items(), styles, strict=True):
+            ax.plot(steps, normalise(per_traj[i]), lw=1.4, color=colour, linestyle=style, label=label)
         ax.set_xlabel("step" if t.source == "reacher rollout" else "frame (far to near)")
         ax.set_ylim(-0.05, 1.05)
         if i == 0:

@@ -293,7 +293,9 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         r["label"] if r["label"].startswith(r["method"]) else f"{r['method']} ({r['label']})": r["label"]
         for r in rows
     }
-    eval_plots.plot_trajectories({k: curves[v] for k, v in legend.items()}, trajectories, plot_path)
+    eval_plots.plot_trajectories(
+        {k: curves[v] for k, v in legend.items()}, trajectories, plot_path, [r["method"] for r in rows]
+    )
     report = {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "dataset": {"path": str(cfg.data), "fingerprint": dataset.fingerprint, "image_size": size},
