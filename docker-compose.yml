@@ -44,7 +44,7 @@ services:
         if [ ! -f /data/reacher/dataset.json ]; then
           dpn collect --env reacher --episodes ${DPN_EPISODES:-3000} --size 64 --workers 2 --out /data/reacher --overwrite
         fi
-        exec dpn train --data /data/reacher --method dpn --preset cpu --steps ${DPN_TRAIN_STEPS:-8000} --threads 2 --device auto --repo /models --name reacher --out /runs/train-reacher
+        exec dpn train --data /data/reacher --method dpn --preset cpu --steps ${DPN_TRAIN_STEPS:-10000} --threads 2 --device auto --repo /models --name reacher --out /runs/train-reacher
     volumes:
       - data:/data
       - models:/models

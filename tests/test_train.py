@@ -18,7 +18,7 @@ from dpn.cli import main as dpn_main
 from metric.checkpoint import list_versions, load_version, version_path
 from metric.encoder import build_encoder
 from trainer.run_state import STATE_JSON, STATE_TENSORS
-from trainer.train import main
+from trainer.train import main, parse_config
 
 FAST = [
     "--preset",
@@ -333,3 +333,19 @@ def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.
     assert ratios.mean() < 0.8, ratios
     assert ratios.min() < 0.5, ratios
     assert cpu_seconds < 90, cpu_seconds
+
+
+@pytest.mark.parametrize(
+    ("argv", "steps", "grad_clip"),
+    [
+        (["--preset", "cpu"], 10000, 1.0),  # DPN's outer clip (docs/method.md, finding 24)
+        (["--method", "inverse"], 8000, 0.0),  # the baselines keep what they were measured with
+        (["--method=vae", "--preset=cpu"], 8000, 0.0),
+        (["--method", "pixel", "--preset", "cpu"], 8000, 0.0),
+        (["--method", "vae", "--grad-clip", "2", "--steps", "5"], 5, 2.0),  # flags still win
+        (["--preset", "tiny"], 1500, 0.0),
+    ],
+)
+def test_preset_defaults_depend_on_the_method(argv: list[str], steps: int, grad_clip: float) -> None:
+    config = parse_config(argv)
+    assert (config.steps, config.grad_clip) == (steps, grad_clip)

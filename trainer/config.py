@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from metric.encoder import EncoderConfig
 
@@ -144,10 +144,13 @@ _PAPER = TrainConfig(
 )
 
 # plan_points 8 once both joints are learned: more points on the fingertip, at no cost to the
-# arm's pose or the action loss (docs/method.md, findings 21-23).
+# arm's pose or the action loss (docs/method.md, findings 21-23). The outer clip at the gradient
+# norm's median (~1) is what lets every seed learn both joints; it slows them, hence 10,000 steps
+# (finding 24).
 _CPU = TrainConfig(
     preset="cpu",
-    steps=8000,
+    steps=10000,
+    grad_clip=1.0,
     encoder=EncoderConfig(
         channels=(32, 32, 32, 32), strides=(2, 2, 1, 1), norm="layer", activation="silu", sharpness=10.0
     ),
@@ -169,6 +172,7 @@ _TINY = dataclasses.replace(
     _CPU,
     preset="tiny",
     steps=1500,
+    grad_clip=0.0,  # the clip slows learning, and 1,500 steps have none to spare
     plan_points=0,  # its gate would not open in 1,500 steps: off, so tests set plan_points themselves
     plan_points_gate=0.0,
     val_every=500,
@@ -179,3 +183,13 @@ _TINY = dataclasses.replace(
 
 PRESETS: dict[str, TrainConfig] = {"paper": _PAPER, "cpu": _CPU, "tiny": _TINY}
 METHOD_NAMES = ("dpn", "inverse", "vae", "pixel")
+
+# The presets are DPN's. The baselines keep what they were measured with (docs/results.md): the
+# `cpu` preset's steps and clip from before DPN's clip, which was tested on DPN alone.
+BASELINE_OVERRIDES: dict[str, dict[str, Any]] = {"cpu": {"steps": 8000, "grad_clip": 0.0}}
+
+
+def preset_config(preset: str, method: str = "dpn") -> TrainConfig:
+    """The defaults of `dpn train --preset PRESET --method METHOD`."""
+    overrides = BASELINE_OVERRIDES.get(preset, {}) if method != "dpn" else {}
+    return dataclasses.replace(PRESETS[preset], **overrides)

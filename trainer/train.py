@@ -30,7 +30,7 @@ from tqdm import tqdm
 from metric.checkpoint import Manifest, save_version, version_path
 from sim.dataset import Dataset, DatasetError, SegmentSampler
 from trainer import distributed
-from trainer.config import METHOD_NAMES, PRESETS, TrainConfig
+from trainer.config import METHOD_NAMES, PRESETS, TrainConfig, preset_config
 from trainer.distributed import SINGLE, Rank
 from trainer.methods import Method, MethodUnavailable, build_method, to_batch
 from trainer.run_state import (
@@ -48,16 +48,22 @@ from trainer.run_state import (
 FLOOR_RATIO_WARN = 0.9
 
 
-def parse_config(argv: list[str]) -> TrainConfig:
-    preset = "cpu"
+def _flag(argv: list[str], name: str, default: str) -> str:
+    """The value of `--name V` or `--name=V` in argv (the last one wins, as in tyro)."""
+    value = default
     for i, arg in enumerate(argv):
-        if arg == "--preset" and i + 1 < len(argv):
-            preset = argv[i + 1]
-        elif arg.startswith("--preset="):
-            preset = arg.split("=", 1)[1]
+        if arg == name and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(name + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def parse_config(argv: list[str]) -> TrainConfig:
+    preset, method = _flag(argv, "--preset", "cpu"), _flag(argv, "--method", "dpn")
     if preset not in PRESETS:
         raise UsageError(f"--preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    return tyro.cli(TrainConfig, default=PRESETS[preset], args=argv, prog="dpn train")
+    return tyro.cli(TrainConfig, default=preset_config(preset, method), args=argv, prog="dpn train")
 
 
 def check_config(config: TrainConfig) -> None:
