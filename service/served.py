@@ -105,15 +105,18 @@ class ServedVersion:
         self.precision = "bf16"
         log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", self.name, self.version, error)
 
-    def _bf16_speedup(self, batch: np.ndarray, rounds: int = 3) -> float:
-        """fp32 over bf16 time of one pass on `batch`: the best of `rounds` alternating passes each,
-        after one untimed pass of each (the other passes above already warmed both)."""
+    def _bf16_speedup(self, batch: np.ndarray, rounds: int = 3, clearly_slower: float = 0.5) -> float:
+        """fp32 over bf16 time of one pass on `batch`: the best of up to `rounds` alternating passes
+        each (the accuracy check above warmed both). It stops after the first round when bf16 is
+        below `clearly_slower` of fp32's speed: these passes hold the model thread, and requests wait."""
         best = {"fp32": float("inf"), "bf16": float("inf")}
         for _ in range(rounds):
             for precision in best:
                 start = time.perf_counter()
                 self.forward(batch, precision)
                 best[precision] = min(best[precision], time.perf_counter() - start)
+            if best["fp32"] / best["bf16"] < clearly_slower:
+                break
         return best["fp32"] / best["bf16"]
 
     def goal_embedding(self, goal: Goal) -> np.ndarray | None:
