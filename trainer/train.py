@@ -1,6 +1,6 @@
 """`dpn train`: fit a metric on a random-interaction dataset, log it, and export its encoder.
 
-    dpn train --data data/reacher48 --method dpn --preset cpu --steps 8000 --name reach
+    dpn train --data data/reacher48 --method dpn --preset cpu --steps 10000 --name reach
 
 Writes, under the run folder (default runs/<name>): `train.csv` and `val.csv` (one row per log or
 validation step), TensorBoard scalars in `tb/`, and the training state `state.safetensors` +
