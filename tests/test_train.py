@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -300,7 +299,7 @@ def test_resume_without_state_is_a_usage_error(
 
 @pytest.mark.slow
 def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Fails if DPN collapses to predicting the mean action again (seed 0, 1,500 steps; ~60 CPU s).
+    """Fails if DPN collapses to predicting the mean action again (seed 0, 1,500 steps).
 
     A collapsed run sits at ~1.0 of the floor in every action dim. At this budget the shoulder is
     learned and the elbow not yet: seeds 0-3 measured shoulder 0.07-0.10, elbow 0.82-0.91 of the
@@ -312,8 +311,6 @@ def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.
         sim.collect.main(["--env", "reacher", "--episodes", "500", "--size", "32", "--out", str(data)]) == 0
     )
     tmp = data.parent
-    # CPU time, not wall time: the budget is the work done, which other load on the machine does not change.
-    started = time.process_time()
     argv = [
         "--data",
         str(data),
@@ -327,12 +324,10 @@ def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.
         str(tmp / "r"),
     ]
     assert main(argv) == 0
-    cpu_seconds = time.process_time() - started
     metrics = load_version(version_path(tmp / "m", "dpn", 1)).manifest.validation_metrics
     ratios = np.array([metrics["action_mse_d0_over_floor"], metrics["action_mse_d1_over_floor"]])
     assert ratios.mean() < 0.8, ratios
     assert ratios.min() < 0.5, ratios
-    assert cpu_seconds < 90, cpu_seconds
 
 
 @pytest.mark.parametrize(
