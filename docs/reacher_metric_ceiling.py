@@ -13,7 +13,9 @@ With `--names` (as `dpn eval-metric` takes them, from `--repo`), it also scores 
 four true distances on the same pairs: the fingertip, the arm's pose (16 points along both links),
 elbow + fingertip, and the joint angles. With `--point-norms` as well, it scores each model's
 feature points under other reductions than the served Huber sum (docs/method.md, finding 15): the
-p-norm over the points' displacements, p = 2, 4, 8 and the largest one.
+p-norm over the points' displacements, p = 2, 4, 8 and the largest one. With `--pca` as well, it
+adds the L2 distance in the latent's top 1-4 principal components (and the top 4 whitened), fitted on the frames of 400
+training episodes (no labels: docs/method.md, finding 25), and prints each model's spectrum.
 """
 
 from __future__ import annotations
@@ -85,13 +87,18 @@ def main() -> None:
     parser.add_argument(
         "--point-norms", action="store_true", help="with --names: also score other reductions of the points"
     )
+    parser.add_argument(
+        "--pca", action="store_true", help="with --point-norms: also the latent's top principal components"
+    )
     args = parser.parse_args()
     if args.point_norms and not args.names:
         parser.error("--point-norms scores the models of --names: give some")
+    if args.pca and not args.point_norms:
+        parser.error("--pca adds rows to the --point-norms table: give --point-norms")
 
     dataset = Dataset.open(args.data)
     episodes = dataset.load()
-    _, val = dataset.split(args.val_fraction, args.split_seed)
+    train, val = dataset.split(args.val_fraction, args.split_seed)
     frames = eval_frames(episodes, val)
     q = episodes["states"][val][..., :2].reshape(-1, 2).astype(np.float64)
     sets = sample_pair_sets(frames, args.pairs, args.goals, np.random.default_rng(args.seed))
@@ -139,7 +146,10 @@ def main() -> None:
         cells = [spearman_scores(metric, fn, len(frames.images), sets) for fn in truths.values()]
         print(f"| {loaded.manifest.name}:{loaded.manifest.version} | " + " | ".join(map(cell, cells)) + " |")
     if args.point_norms:
-        point_norm_table(args, frames, sets, truth, table["16 points spread evenly along the arm"])
+        fit = None
+        if args.pca:
+            fit = eval_frames(episodes, np.random.default_rng(args.seed).choice(train, 400, replace=False))
+        point_norm_table(args, frames, sets, truth, table["16 points spread evenly along the arm"], fit)
 
 
 def served_distance(diff: torch.Tensor, delta: float, reduction: Reduction) -> torch.Tensor:
@@ -161,8 +171,12 @@ def point_norm_table(
     sets: PairSets,
     tip: DistanceFn,
     arm: DistanceFn,
+    fit: EvalFrames | None = None,
 ) -> None:
-    """Each model's feature points under every reduction, against the fingertip and the arm's pose."""
+    """Each model's feature points under every reduction, against the fingertip and the arm's pose.
+
+    With `fit` (training frames), also the L2 distance in the top principal components of the latent.
+    """
     print("\n| model | reduction | fingertip: pairs / goals / local | arm pose: pairs / goals / local |")
     print("|---|---|---|---|")
     for loaded in load_models(args.repo, parse_names(args.names)):
@@ -176,10 +190,30 @@ def point_norm_table(
         emb = embed(loaded.encoder, frames.images).double()
         m = loaded.manifest
         served = partial(served_distance, delta=m.huber_delta, reduction=m.reward_reduction)
-        for name, reduce in REDUCTIONS.items():
+        reductions = dict(REDUCTIONS)
+        if fit is not None:
+            basis, spectrum = principal_axes(embed(loaded.encoder, fit.images).double())
+            print(f"| {m.name}:{m.version} | spectrum / largest: {np.round(spectrum[:8], 3).tolist()} | | |")
+            for k in (1, 2, 3, 4):
+                reductions[f"top {k} principal components, L2"] = partial(project_norm, basis=basis[:, :k])
+            # Whitened: every axis at unit variance (the ratios scale all distances alike).
+            whitened = basis[:, :4] / torch.from_numpy(spectrum[:4]).sqrt()
+            reductions["top 4 principal components, whitened, L2"] = partial(project_norm, basis=whitened)
+        for name, reduce in reductions.items():
             metric = reduced_distance(emb, reduce or served)
             cells = [spearman_scores(metric, t, len(frames.images), sets) for t in (tip, arm)]
             print(f"| {m.name}:{m.version} | {name} | " + " | ".join(map(cell, cells)) + " |")
+
+
+def principal_axes(emb: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
+    """Principal axes [D, D] of embeddings [N, D], largest first, and their variances over the largest."""
+    variances, axes = torch.linalg.eigh(torch.cov((emb - emb.mean(0)).T))
+    variances, axes = variances.flip(0), axes.flip(1)
+    return axes, (variances / variances[0]).numpy()
+
+
+def project_norm(diff: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+    return (diff @ basis).norm(dim=-1)
 
 
 if __name__ == "__main__":

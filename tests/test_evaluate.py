@@ -293,3 +293,26 @@ def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> N
     assert reductions["point p = 2"](diff).item() == pytest.approx(26**0.5)
     assert reductions["point p = 4"](diff).item() == pytest.approx((5**4 + 1) ** 0.25)
     assert reductions["Huber sum (served)"] is None  # the model's own manifest distance
+
+
+def test_principal_axes_of_the_ceiling_script_find_the_latent_plane() -> None:
+    """docs/reacher_metric_ceiling.py --pca (finding 25): a latent that varies in one plane of 4 dims has
+    two principal axes spanning it, largest first, and distance in them ignores the other dims."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
+    spec = importlib.util.spec_from_file_location("reacher_metric_ceiling", path)
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    g = torch.Generator().manual_seed(0)
+    plane = torch.randn(500, 2, generator=g, dtype=torch.float64) * torch.tensor(
+        [3.0, 1.0], dtype=torch.float64
+    )
+    emb = torch.cat([plane, 0.01 * torch.randn(500, 2, generator=g, dtype=torch.float64)], dim=1)
+    axes, spectrum = script.principal_axes(emb)
+    assert spectrum[0] == pytest.approx(1.0) and 0.05 < spectrum[1] < 0.2 and spectrum[2] < 1e-3
+    assert abs(axes[0, 0].item()) > 0.99  # the widest direction first
+    diff = torch.tensor([[0.0, 0.0, 5.0, 5.0], [3.0, 4.0, 0.0, 0.0]], dtype=torch.float64)
+    dist = script.project_norm(diff, axes[:, :2])
+    assert dist[0].item() < 0.1 and dist[1].item() == pytest.approx(5.0, abs=1e-3)
