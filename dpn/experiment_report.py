@@ -120,6 +120,23 @@ def _fmt(mean: float, sem: float | None) -> str:
     return f"{mean:.4f} ± {sem:.4f}" if sem is not None else f"{mean:.4f} ± n/a"
 
 
+FLOOR_COLUMN = "val action MSE / floor"
+
+
+def floor_cell(model: Mapping[str, Any] | None) -> str:
+    """Per action dim, the trained model's validation action MSE over the mean-action floor.
+
+    Near 1 the model did not learn that action, and its reward misses what that joint moves (the
+    demo's 1,500 steps often leave the elbow there); the VAE and pixel distance predict no actions.
+    """
+    metrics = (model or {}).get("validation_metrics") or {}
+    ratios, d = [], 0
+    while f"action_mse_d{d}_over_floor" in metrics:
+        ratios.append(float(metrics[f"action_mse_d{d}_over_floor"]))
+        d += 1
+    return ", ".join(f"{r:.2f}" for r in ratios) or "-"
+
+
 def markdown(
     cfg: ExperimentConfig, plan: Plan, models: Mapping[str, Mapping[str, Any]], summary: Mapping[str, Any],
     timings: Mapping[str, Any], dataset: Mapping[str, Any], records: Sequence[Mapping[str, Any]],
@@ -146,8 +163,8 @@ def markdown(
     distractor = any(s["final_distractor_displacement_mean"] is not None for s in summary.values())
     extra = f" {DISTRACTOR_COLUMN} |" if distractor else ""
     lines += [
-        f"| method | {TABLE_COLUMN} |{extra} runs | model version | steps trained |",
-        "|---|---:|" + ("---:|" if distractor else "") + "---:|---:|---:|",
+        f"| method | {TABLE_COLUMN} |{extra} runs | model version | steps trained | {FLOOR_COLUMN} |",
+        "|---|---:|" + ("---:|" if distractor else "") + "---:|---:|---:|---|",
     ]
     for row, s in summary.items():
         model = models.get(row)
@@ -157,7 +174,7 @@ def markdown(
             moved = s["final_distractor_displacement_mean"]
             moved_cell = "-" if moved is None else _fmt(moved, s["final_distractor_displacement_sem"])
             cell += f" | {moved_cell}"
-        lines.append(f"| {row} | {cell} | {s['runs']} | {version} | {steps} |")
+        lines.append(f"| {row} | {cell} | {s['runs']} | {version} | {steps} | {floor_cell(model)} |")
     lines += [
         "",
         "![true distance vs env steps](distance_vs_steps.png)",

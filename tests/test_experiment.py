@@ -195,7 +195,10 @@ def test_table_has_a_distractor_column_only_where_runs_report_one(moved: list[fl
     ]  # fmt: skip
     summary = method_summary(["dpn"], records)
     dataset = {"episodes": 1, "length": 1, "image_size": 48, "seed": 0, "fingerprint": "f"}
-    models = {"dpn": {"version": 1, "steps_trained": 5}}
+    # The floor column reads the planner's per-dim ratios, not the summed (multi-step) ones.
+    val = {"action_mse_d0_over_floor": 0.031, "action_mse_d1_over_floor": 0.904}
+    val |= {"summed_action_mse_d0_over_floor": 0.5, "action_mse_noplan_d0_over_floor": 1.0}
+    models = {"dpn": {"version": 1, "steps_trained": 5, "validation_metrics": val}}
     table = markdown(cfg, make_plan(cfg), models, summary, {}, dataset, records)
     header = next(line for line in table.splitlines() if line.startswith("| method"))
     if moved[0] is None:
@@ -204,7 +207,15 @@ def test_table_has_a_distractor_column_only_where_runs_report_one(moved: list[fl
         )
     else:
         assert DISTRACTOR_COLUMN in header
-        assert "| dpn | 0.1500 ± 0.0500 | 0.0200 ± 0.0100 | 2 | 1 | 5 |" in table
+        assert "| dpn | 0.1500 ± 0.0500 | 0.0200 ± 0.0100 | 2 | 1 | 5 | 0.03, 0.90 |" in table
+
+
+def test_floor_column_is_a_dash_for_models_without_action_metrics() -> None:
+    from dpn.experiment_report import floor_cell
+
+    assert floor_cell(None) == "-"  # the oracle row: no model
+    assert floor_cell({"validation_metrics": {"recon_mse": 0.01}}) == "-"  # a VAE
+    assert floor_cell({"validation_metrics": {"action_mse_d0_over_floor": 0.5}}) == "0.50"
 
 
 def _processes_mentioning(text: str) -> list[int]:
