@@ -30,11 +30,14 @@ class DemoConfig:
     """Comma-separated reacher tasks."""
     seeds: str = "0"
     """Comma-separated SAC seeds."""
-    episodes: int = 500
+    # 1,500 episodes and 3,000 steps: with 500 episodes the elbow was still at 0.83 of its floor
+    # after 3,000 steps; on the 1,500-episode set 5 of 9 preset seeds had learned it by then and none
+    # by 1,500 steps (docs/results.md, "Reacher at the demo's scale"). Collecting costs seconds.
+    episodes: int = 1500
     """Random-interaction episodes to collect."""
     size: int = 48
     """Image size of the collected frames."""
-    train_steps: int = 1500
+    train_steps: int = 3000
     """Optimiser steps of the DPN training (cpu preset)."""
     rl_steps: int = 5000
     """Env steps per SAC run."""
