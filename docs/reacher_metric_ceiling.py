@@ -149,7 +149,10 @@ def main() -> None:
         fit = None
         if args.pca:
             fit = eval_frames(episodes, np.random.default_rng(args.seed).choice(train, 400, replace=False))
-        point_norm_table(args, frames, sets, truth, table["16 points spread evenly along the arm"], fit)
+        joints_xy = np.concatenate([elbow, tip], axis=1)
+        point_norm_table(
+            args, frames, sets, truth, table["16 points spread evenly along the arm"], fit, joints_xy
+        )
 
 
 def served_distance(diff: torch.Tensor, delta: float, reduction: Reduction) -> torch.Tensor:
@@ -172,6 +175,7 @@ def point_norm_table(
     tip: DistanceFn,
     arm: DistanceFn,
     fit: EvalFrames | None = None,
+    joints_xy: np.ndarray | None = None,
 ) -> None:
     """Each model's feature points under every reduction, against the fingertip and the arm's pose.
 
@@ -194,6 +198,12 @@ def point_norm_table(
         if fit is not None:
             basis, spectrum = principal_axes(embed(loaded.encoder, fit.images).double())
             print(f"| {m.name}:{m.version} | spectrum / largest: {np.round(spectrum[:8], 3).tolist()} | | |")
+            if joints_xy is not None:
+                r2 = linear_fit_r2(emb.numpy(), joints_xy)
+                print(
+                    f"| {m.name}:{m.version} | points linear in (elbow, fingertip), R² > 0.95: "
+                    f"{int((r2 > 0.95).sum())} of {len(r2)} moving (median R² {np.median(r2):.3f}) | | |"
+                )
             for k in (1, 2, 3, 4):
                 reductions[f"top {k} principal components, L2"] = partial(project_norm, basis=basis[:, :k])
             # Whitened: every axis at unit variance (the ratios scale all distances alike).
@@ -210,6 +220,21 @@ def principal_axes(emb: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
     variances, axes = torch.linalg.eigh(torch.cov((emb - emb.mean(0)).T))
     variances, axes = variances.flip(0), axes.flip(1)
     return axes, (variances / variances[0]).numpy()
+
+
+def linear_fit_r2(emb: np.ndarray, joints_xy: np.ndarray, min_std: float = 0.05) -> np.ndarray:
+    """R² of a linear fit of each moving feature point's (x, y) on the true elbow and fingertip (x, y).
+
+    Every point of a rigid 2-link arm is such a function, so a point that tracks the arm fits at ~1.
+    """
+    design = np.concatenate([joints_xy, np.ones((len(joints_xy), 1))], axis=1)
+    r2 = []
+    for xy in emb.reshape(len(emb), -1, 2).transpose(1, 0, 2):
+        if xy.std(axis=0).max() < min_std:
+            continue  # a point that does not move says nothing about the arm
+        coef, *_ = np.linalg.lstsq(design, xy, rcond=None)
+        r2.append(1 - ((xy - design @ coef) ** 2).sum() / ((xy - xy.mean(axis=0)) ** 2).sum())
+    return np.array(r2)
 
 
 def project_norm(diff: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:

@@ -316,3 +316,24 @@ def test_principal_axes_of_the_ceiling_script_find_the_latent_plane() -> None:
     diff = torch.tensor([[0.0, 0.0, 5.0, 5.0], [3.0, 4.0, 0.0, 0.0]], dtype=torch.float64)
     dist = script.project_norm(diff, axes[:, :2])
     assert dist[0].item() < 0.1 and dist[1].item() == pytest.approx(5.0, abs=1e-3)
+
+
+def test_linear_fit_census_tells_arm_points_from_others() -> None:
+    """docs/reacher_metric_ceiling.py --pca (finding 25): a point on the forearm fits the elbow and
+    fingertip positions linearly (R² ~1); a point that follows a joint angle does not; still points are left out."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
+    spec = importlib.util.spec_from_file_location("reacher_metric_ceiling", path)
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(400, 2))
+    elbow = np.stack([np.cos(q[:, 0]), np.sin(q[:, 0])], axis=1)
+    tip = elbow + np.stack([np.cos(q.sum(1)), np.sin(q.sum(1))], axis=1)
+    forearm = 0.3 * elbow + 0.7 * tip
+    angle_point = np.stack([q[:, 1] / np.pi, np.zeros(len(q))], axis=1)  # moves with the elbow's angle
+    still = np.full((len(q), 2), 0.5)
+    emb = np.concatenate([forearm, angle_point, still], axis=1)
+    r2 = script.linear_fit_r2(emb, np.concatenate([elbow, tip], axis=1))
+    assert len(r2) == 2 and r2[0] > 0.999 and r2[1] < 0.5
