@@ -126,8 +126,8 @@ FLOOR_COLUMN = "val action MSE / floor"
 def floor_cell(model: Mapping[str, Any] | None) -> str:
     """Per action dim, the trained model's validation action MSE over the mean-action floor.
 
-    Near 1 the model did not learn that action, and its reward misses what that joint moves (the
-    demo's 1,500 steps often leave the elbow there); the VAE and pixel distance predict no actions.
+    Near 1 the model did not learn that action, and its reward misses what that joint moves (a short
+    run often leaves the elbow there); the VAE and pixel distance predict no actions.
     """
     metrics = (model or {}).get("validation_metrics") or {}
     ratios, d = [], 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import types
 from pathlib import Path
 
 import numpy as np
@@ -276,9 +277,8 @@ def test_models_that_held_out_different_episodes_are_not_scored_together(
     assert main([*argv, "--split-seed", "0", "--val-fraction", "0.25", "--goals", "2"]) == 0
 
 
-def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> None:
-    """docs/reacher_metric_ceiling.py --point-norms (docs/method.md, finding 15): latents are
-    (x0, y0, x1, y1, ...) feature points, and each reduction works on each point's displacement."""
+def _ceiling_script() -> types.ModuleType:
+    """docs/reacher_metric_ceiling.py, a script rather than a package module, loaded from its path."""
     import importlib.util
 
     path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
@@ -286,6 +286,13 @@ def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> N
     assert spec is not None and spec.loader is not None
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
+    return script
+
+
+def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> None:
+    """docs/reacher_metric_ceiling.py --point-norms (docs/method.md, finding 15): latents are
+    (x0, y0, x1, y1, ...) feature points, and each reduction works on each point's displacement."""
+    script = _ceiling_script()
     # Point 0 moves by (3, 4) -> 5, point 1 by (0, 1) -> 1; interleaved x, y as the soft-argmax emits.
     diff = torch.tensor([[3.0, 4.0, 0.0, 1.0]], dtype=torch.float64)
     reductions = script.REDUCTIONS
@@ -298,13 +305,7 @@ def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> N
 def test_principal_axes_of_the_ceiling_script_find_the_latent_plane() -> None:
     """docs/reacher_metric_ceiling.py --pca (finding 25): a latent that varies in one plane of 4 dims has
     two principal axes spanning it, largest first, and distance in them ignores the other dims."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
-    spec = importlib.util.spec_from_file_location("reacher_metric_ceiling", path)
-    assert spec is not None and spec.loader is not None
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _ceiling_script()
     g = torch.Generator().manual_seed(0)
     plane = torch.randn(500, 2, generator=g, dtype=torch.float64) * torch.tensor(
         [3.0, 1.0], dtype=torch.float64
@@ -321,13 +322,7 @@ def test_principal_axes_of_the_ceiling_script_find_the_latent_plane() -> None:
 def test_linear_fit_census_tells_arm_points_from_others() -> None:
     """docs/reacher_metric_ceiling.py --pca (finding 25): a point on the forearm fits the elbow and
     fingertip positions linearly (R² ~1); a point that follows a joint angle does not; still points are left out."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
-    spec = importlib.util.spec_from_file_location("reacher_metric_ceiling", path)
-    assert spec is not None and spec.loader is not None
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _ceiling_script()
     q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(400, 2))
     elbow = np.stack([np.cos(q[:, 0]), np.sin(q[:, 0])], axis=1)
     tip = elbow + np.stack([np.cos(q.sum(1)), np.sin(q.sum(1))], axis=1)
