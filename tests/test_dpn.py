@@ -198,6 +198,27 @@ def test_plan_points_gate_opens_at_the_first_validation_that_learned_every_actio
         )
 
 
+def test_point_noise_perturbs_training_only(reacher: Path) -> None:
+    batch = batch_of(reacher)
+    torch.manual_seed(0)
+    clean = DPN(tiny(), action_dim=2, horizon=1)
+    noisy = DPN(tiny(point_noise=0.1), action_dim=2, horizon=1)
+    noisy.load_state_dict(clean.state_dict())
+    clean_loss = [float(clean.loss(batch)[0]) for _ in range(2)]
+    noisy_loss = [float(noisy.loss(batch)[0]) for _ in range(2)]
+    assert clean_loss[0] == clean_loss[1]  # zero start, no plan_points: nothing random without noise
+    assert noisy_loss[0] != noisy_loss[1] and clean_loss[0] not in noisy_loss
+    assert clean.validate(batch) == noisy.validate(batch)  # validation plans on the clean points
+    with pytest.raises(ValueError, match="point_noise"):
+        DPN(tiny(point_noise=-0.1), action_dim=2, horizon=1)
+    with pytest.raises(ValueError, match="point_noise"):
+        DPN(
+            tiny(point_noise=0.1, encoder=dataclasses.replace(tiny().encoder, head_dim=6)),
+            action_dim=2,
+            horizon=1,
+        )
+
+
 PLANNER_CASES = [
     {},  # the tiny preset: relu, residual g, join_state, clipped planner gradients, zero start
     {"mlp_activation": "silu", "plan_init": "posterior", "horizon": 3},

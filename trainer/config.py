@@ -103,6 +103,8 @@ class TrainConfig:
     """Training step from which `plan_points` applies; all points before it (0: from the start)."""
     plan_points_gate: float = 0.0
     """Start `plan_points` at the first validation from `plan_points_from` on with action MSE / floor <= this in every dim (0: no gate)."""
+    point_noise: float = 0.0
+    """Std of Gaussian noise added to every feature-point coordinate of both frames in training, not validation (0: off; the paper)."""
 
     vae_beta: float = 1.0
     """VAE baseline: weight of its KL term."""

@@ -87,7 +87,7 @@ def check_config(config: TrainConfig) -> None:
     ):
         if getattr(config, field) < 1:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
-    for field in ("plan_points", "plan_points_from", "plan_points_gate"):
+    for field in ("plan_points", "plan_points_from", "plan_points_gate", "point_noise"):
         if getattr(config, field) < 0:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 0, got {getattr(config, field)}")
     if config.lr <= 0:
