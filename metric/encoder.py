@@ -41,6 +41,8 @@ class EncoderConfig:
     """Whether the soft-argmax sharpness is a trained parameter."""
     head_dim: int = 0
     """Optional linear layer on the feature points (0: none; the VAE uses it for its mean)."""
+    point_weights: bool = False
+    """Scale each feature point by a fixed weight (a `point_weights` buffer, set after training: trainer.point_weights)."""
 
     def __post_init__(self) -> None:
         # Manifests are JSON: a value outside a Literal would otherwise build a different network.
@@ -60,6 +62,8 @@ class EncoderConfig:
                 raise ValueError("channels, strides and kernel_size must be positive")
         if self.head_dim < 0:
             raise ValueError(f"head_dim must be >= 0, got {self.head_dim}")
+        if self.point_weights and (self.kind != "conv_softargmax" or self.head_dim):
+            raise ValueError("point_weights needs a latent of feature points (conv_softargmax, head_dim 0)")
 
     @property
     def latent_dim(self) -> int:
@@ -134,12 +138,21 @@ class ConvSoftArgmaxEncoder(nn.Module):
         self.convs = nn.Sequential(*layers[:-1])
         self.softargmax = SpatialSoftArgmax(config.sharpness, config.learn_sharpness)
         self.head = nn.Linear(2 * in_ch, config.head_dim) if config.head_dim else nn.Identity()
+        self.point_weights: torch.Tensor | None
+        if config.point_weights:
+            # A buffer, so the weights file (and its sha256) holds the weights with the rest of f.
+            self.register_buffer("point_weights", torch.ones(in_ch))
+        else:
+            self.point_weights = None
 
     def feature_maps(self, images: torch.Tensor) -> torch.Tensor:
         return self.convs(normalize_images(images))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.head(self.softargmax(self.feature_maps(images)))
+        points = self.softargmax(self.feature_maps(images))
+        if self.point_weights is not None:
+            points = (points.view(len(points), -1, 2) * self.point_weights[:, None]).flatten(1)
+        return self.head(points)
 
 
 class PixelEncoder(nn.Module):

@@ -204,8 +204,8 @@ def test_point_noise_perturbs_training_only(reacher: Path) -> None:
     clean = DPN(tiny(), action_dim=2, horizon=1)
     noisy = DPN(tiny(point_noise=0.1), action_dim=2, horizon=1)
     noisy.load_state_dict(clean.state_dict())
-    clean_loss = [float(clean.loss(batch)[0]) for _ in range(2)]
-    noisy_loss = [float(noisy.loss(batch)[0]) for _ in range(2)]
+    clean_loss = [float(clean.loss(batch)[0].detach()) for _ in range(2)]
+    noisy_loss = [float(noisy.loss(batch)[0].detach()) for _ in range(2)]
     assert clean_loss[0] == clean_loss[1]  # zero start, no plan_points: nothing random without noise
     assert noisy_loss[0] != noisy_loss[1] and clean_loss[0] not in noisy_loss
     assert clean.validate(batch) == noisy.validate(batch)  # validation plans on the clean points

@@ -19,6 +19,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from metric.encoder import EncoderConfig
 from trainer.config import TrainConfig
 from trainer.methods import Method
 
@@ -29,6 +30,7 @@ RANKS_JSON = "ranks.json"  # every rank's final weight checksums (rank 0 writes 
 RESUME_FREE_FIELDS = {
     *("steps", "resume", "init_from", "device", "threads", "nproc", "repo", "name", "out"),
     *("val_every", "log_every", "save_every", "floor_warn_fraction"),
+    "point_spread_power",  # how the exported version is served, not how it trains
 }
 # A schedule that starts at a step: (what it sets, the step it starts at, what else delays it). Its fields may differ on
 # --resume while neither run's schedule has started by the saved step, as the steps so far are then
@@ -156,9 +158,11 @@ def load_state(
         raise UsageError(
             f"--steps: the saved run is already at step {meta['step']}, past --steps {config.steps}"
         )
-    saved, current = meta["config"], config_dict(config)
+    saved, current = dict(meta["config"]), config_dict(config)
     # An option added after the run was saved did not exist then: the run had its default.
     defaults = config_dict(TrainConfig())
+    if isinstance(saved.get("encoder"), dict):
+        saved["encoder"] = {**EncoderConfig().to_dict(), **saved["encoder"]}
     differs = {
         k for k in current if k not in RESUME_FREE_FIELDS and saved.get(k, defaults.get(k)) != current[k]
     }

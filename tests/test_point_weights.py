@@ -1,0 +1,142 @@
+"""Spread-weighted feature points: fitted on training frames at export, carried by the weights file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import sim.collect
+from dpn.cli import main as dpn_main
+from metric.checkpoint import CheckpointError, load_version, save_version, version_path
+from metric.encoder import EncoderConfig, build_encoder
+from sim.dataset import Dataset
+from trainer.point_weights import fit_frames, spread_weights, weighted_encoder
+from trainer.run_state import STATE_JSON
+from trainer.train import main
+
+SIZE = 32
+CONFIG = EncoderConfig(image_size=SIZE, channels=(8, 8, 8, 8))
+
+
+@pytest.fixture(scope="module")
+def reacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "reacher"
+    assert (
+        sim.collect.main(["--env", "reacher", "--episodes", "30", "--size", str(SIZE), "--out", str(out)])
+        == 0
+    )
+    return out
+
+
+def frames_of(data: Path) -> np.ndarray:
+    return Dataset.open(data).load()["images"][:20].reshape(-1, SIZE, SIZE, 3)
+
+
+def test_weights_follow_each_points_spread(reacher: Path) -> None:
+    torch.manual_seed(0)
+    encoder = build_encoder(CONFIG).eval()
+    frames = frames_of(reacher)
+    with torch.no_grad():
+        points = encoder(torch.from_numpy(frames)).double().view(len(frames), -1, 2)
+    spread = points.var(dim=0).sum(dim=-1).sqrt()
+    weights = spread_weights(encoder, frames, power=3.0)
+    assert weights.shape == (8,) and float(weights.max()) == pytest.approx(1.0)
+    assert torch.equal(weights.argsort(), spread.argsort())  # more spread, more weight
+    assert torch.allclose(weights.double(), (spread / spread.max()) ** 3, rtol=1e-5)
+    assert torch.all(spread_weights(encoder, frames, power=0.0) == 1.0)
+    with pytest.raises(ValueError, match="do not move"):
+        spread_weights(encoder, frames[:1], power=1.0)  # one frame: no spread
+
+
+def test_weighted_encoder_scales_each_point_and_round_trips(reacher: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    encoder = build_encoder(CONFIG).eval()
+    weights = torch.linspace(0.1, 1.0, 8)
+    weighted, config = weighted_encoder(encoder, CONFIG, weights)
+    assert config.point_weights and not CONFIG.point_weights
+    frames = torch.from_numpy(frames_of(reacher)[:5])
+    with torch.no_grad():
+        plain, scaled = encoder(frames), weighted(frames)
+    assert torch.allclose(scaled, (plain.view(5, -1, 2) * weights[:, None]).flatten(1))
+    assert encoder.point_weights is None  # the trained encoder is left as it was
+    manifest = save_version(tmp_path, "w", weighted, config, "dpn")
+    folder = version_path(tmp_path, "w", manifest.version)
+    loaded = load_version(folder)
+    assert loaded.manifest.architecture["point_weights"] is True
+    with torch.no_grad():
+        assert torch.equal(loaded.encoder(frames), scaled)
+    # The weights are in the weights file, so its sha256 covers them: a changed weight is refused.
+    from safetensors.torch import load_file, save_file
+
+    tensors = load_file(str(folder / "encoder.safetensors"))
+    tensors["point_weights"] = torch.ones(8)
+    save_file(tensors, str(folder / "encoder.safetensors"))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_version(folder)
+
+
+def test_point_weights_need_feature_points() -> None:
+    with pytest.raises(ValueError, match="point_weights"):
+        EncoderConfig(image_size=SIZE, head_dim=4, point_weights=True)
+    with pytest.raises(ValueError, match="point_weights"):
+        EncoderConfig(kind="pixel", image_size=SIZE, point_weights=True)
+    vae_like = EncoderConfig(image_size=SIZE, channels=(8, 8, 8, 8), head_dim=4)
+    with pytest.raises(ValueError, match="feature points"):
+        weighted_encoder(build_encoder(vae_like), vae_like, torch.ones(8))
+
+
+def train_args(data: Path, tmp: Path, *extra: str) -> list[str]:
+    return [
+        "--data", str(data), "--repo", str(tmp / "models"), "--name", "reach", "--out", str(tmp / "run"),
+        "--preset", "tiny", "--steps", "10", "--val-every", "10", "--val-segments", "16", *extra,
+    ]  # fmt: skip
+
+
+def test_train_exports_spread_weights_and_resume_refits_them(reacher: Path, tmp_path: Path) -> None:
+    assert main(train_args(reacher, tmp_path, "--point-spread-power", "2")) == 0
+    first = load_version(version_path(tmp_path / "models", "reach", 1))
+    assert first.manifest.architecture["point_weights"] is True
+    assert first.manifest.training_config["point_spread_power"] == 2.0
+    # The weights are the trained encoder's spread over the training episodes' frames.
+    dataset = Dataset.open(reacher)
+    train_idx, _ = dataset.split(0.1, 0)
+    fit = fit_frames(dataset.load()["images"], train_idx)
+    plain = build_encoder(EncoderConfig.from_dict({**first.manifest.architecture, "point_weights": False}))
+    state = {k: v for k, v in first.encoder.state_dict().items() if k != "point_weights"}
+    plain.load_state_dict(state)
+    assert torch.allclose(first.encoder.point_weights, spread_weights(plain, fit, 2.0))
+    # A finished run re-exported with another power: a new version, same training, other weights.
+    assert main(train_args(reacher, tmp_path, "--point-spread-power", "6", "--resume")) == 0
+    second = load_version(version_path(tmp_path / "models", "reach", 2))
+    assert second.manifest.steps_trained == 10
+    assert torch.allclose(second.encoder.point_weights, first.encoder.point_weights**3, rtol=1e-4)
+    assert json.loads((tmp_path / "run" / STATE_JSON).read_text())["step"] == 10
+
+
+def test_tiny_and_baselines_export_plain_points(reacher: Path, tmp_path: Path) -> None:
+    assert main(train_args(reacher, tmp_path)) == 0
+    assert (
+        load_version(version_path(tmp_path / "models", "reach", 1)).manifest.architecture["point_weights"]
+        is False
+    )
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--point-spread-power", "-1"], "--point-spread-power"),
+        (["--method", "vae", "--point-spread-power", "4"], "--point-spread-power"),
+        (["--encoder.point-weights"], "--encoder.point-weights"),
+    ],
+)
+def test_bad_point_weight_options_are_refused(
+    reacher: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], field: str
+) -> None:
+    assert dpn_main(["train", *train_args(reacher, tmp_path, *extra)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and field in err and "Traceback" not in err
+    assert not (tmp_path / "models").exists()
