@@ -1,4 +1,4 @@
-"""Spread-weighted feature points: fitted on training frames at export, carried by the weights file."""
+"""Motion-weighted feature points: fitted on training episodes at export, carried by the weights file."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from dpn.cli import main as dpn_main
 from metric.checkpoint import CheckpointError, load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
 from sim.dataset import Dataset
-from trainer.point_weights import fit_frames, spread_weights, weighted_encoder
+from trainer.point_weights import fit_episodes, motion_weights, weighted_encoder
 from trainer.run_state import STATE_JSON
 from trainer.train import main
 
@@ -32,24 +32,29 @@ def reacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def frames_of(data: Path) -> np.ndarray:
-    return Dataset.open(data).load()["images"][:20].reshape(-1, SIZE, SIZE, 3)
+def episodes_of(data: Path) -> np.ndarray:
+    return Dataset.open(data).load()["images"][:20]  # [E, T+1, S, S, 3]
 
 
-def test_weights_follow_each_points_spread(reacher: Path) -> None:
+def test_weights_follow_each_points_motion_per_step(reacher: Path) -> None:
     torch.manual_seed(0)
     encoder = build_encoder(CONFIG).eval()
-    frames = frames_of(reacher)
+    episodes = episodes_of(reacher)
     with torch.no_grad():
-        points = encoder(torch.from_numpy(frames)).double().view(len(frames), -1, 2)
-    spread = points.var(dim=0).sum(dim=-1).sqrt()
-    weights = spread_weights(encoder, frames, power=3.0)
+        points = encoder(torch.from_numpy(episodes.reshape(-1, SIZE, SIZE, 3))).double()
+    points = points.view(*episodes.shape[:2], -1, 2)
+    motion = (points[:, 1:] - points[:, :-1]).norm(dim=-1).mean(dim=(0, 1))
+    weights = motion_weights(encoder, episodes, power=3.0)
     assert weights.shape == (8,) and float(weights.max()) == pytest.approx(1.0)
-    assert torch.equal(weights.argsort(), spread.argsort())  # more spread, more weight
-    assert torch.allclose(weights.double(), (spread / spread.max()) ** 3, rtol=1e-5)
-    assert torch.all(spread_weights(encoder, frames, power=0.0) == 1.0)
+    assert torch.equal(weights.argsort(), motion.argsort())  # more motion, more weight
+    assert torch.allclose(weights.double(), (motion / motion.max()) ** 3, rtol=1e-5)
+    # Motion is per step within an episode: frames shuffled across episodes would move far more.
+    assert not torch.allclose(weights, motion_weights(encoder, episodes.swapaxes(0, 1), power=3.0))
+    assert torch.all(motion_weights(encoder, episodes, power=0.0) == 1.0)
+    with pytest.raises(ValueError, match="no step"):
+        motion_weights(encoder, episodes[:, :1], power=1.0)
     with pytest.raises(ValueError, match="do not move"):
-        spread_weights(encoder, frames[:1], power=1.0)  # one frame: no spread
+        motion_weights(encoder, np.repeat(episodes[:, :1], 3, axis=1), power=1.0)
 
 
 def test_weighted_encoder_scales_each_point_and_round_trips(reacher: Path, tmp_path: Path) -> None:
@@ -58,7 +63,7 @@ def test_weighted_encoder_scales_each_point_and_round_trips(reacher: Path, tmp_p
     weights = torch.linspace(0.1, 1.0, 8)
     weighted, config = weighted_encoder(encoder, CONFIG, weights)
     assert config.point_weights and not CONFIG.point_weights
-    frames = torch.from_numpy(frames_of(reacher)[:5])
+    frames = torch.from_numpy(episodes_of(reacher)[0, :5])
     with torch.no_grad():
         plain, scaled = encoder(frames), weighted(frames)
     assert torch.allclose(scaled, (plain.view(5, -1, 2) * weights[:, None]).flatten(1))
@@ -96,21 +101,21 @@ def train_args(data: Path, tmp: Path, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
-def test_train_exports_spread_weights_and_resume_refits_them(reacher: Path, tmp_path: Path) -> None:
-    assert main(train_args(reacher, tmp_path, "--point-spread-power", "2")) == 0
+def test_train_exports_motion_weights_and_resume_refits_them(reacher: Path, tmp_path: Path) -> None:
+    assert main(train_args(reacher, tmp_path, "--point-motion-power", "2")) == 0
     first = load_version(version_path(tmp_path / "models", "reach", 1))
     assert first.manifest.architecture["point_weights"] is True
-    assert first.manifest.training_config["point_spread_power"] == 2.0
-    # The weights are the trained encoder's spread over the training episodes' frames.
+    assert first.manifest.training_config["point_motion_power"] == 2.0
+    # The weights are the trained encoder's motion over the training episodes' steps.
     dataset = Dataset.open(reacher)
     train_idx, _ = dataset.split(0.1, 0)
-    fit = fit_frames(dataset.load()["images"], train_idx)
+    fit = fit_episodes(dataset.load()["images"], train_idx)
     plain = build_encoder(EncoderConfig.from_dict({**first.manifest.architecture, "point_weights": False}))
     state = {k: v for k, v in first.encoder.state_dict().items() if k != "point_weights"}
     plain.load_state_dict(state)
-    assert torch.allclose(first.encoder.point_weights, spread_weights(plain, fit, 2.0))
+    assert torch.allclose(first.encoder.point_weights, motion_weights(plain, fit, 2.0))
     # A finished run re-exported with another power: a new version, same training, other weights.
-    assert main(train_args(reacher, tmp_path, "--point-spread-power", "6", "--resume")) == 0
+    assert main(train_args(reacher, tmp_path, "--point-motion-power", "6", "--resume")) == 0
     second = load_version(version_path(tmp_path / "models", "reach", 2))
     assert second.manifest.steps_trained == 10
     assert torch.allclose(second.encoder.point_weights, first.encoder.point_weights**3, rtol=1e-4)
@@ -128,8 +133,8 @@ def test_tiny_and_baselines_export_plain_points(reacher: Path, tmp_path: Path) -
 @pytest.mark.parametrize(
     ("extra", "field"),
     [
-        (["--point-spread-power", "-1"], "--point-spread-power"),
-        (["--method", "vae", "--point-spread-power", "4"], "--point-spread-power"),
+        (["--point-motion-power", "-1"], "--point-motion-power"),
+        (["--method", "vae", "--point-motion-power", "4"], "--point-motion-power"),
         (["--encoder.point-weights"], "--encoder.point-weights"),
     ],
 )

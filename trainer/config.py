@@ -103,8 +103,8 @@ class TrainConfig:
     """Training step from which `plan_points` applies; all points before it (0: from the start)."""
     plan_points_gate: float = 0.0
     """Start `plan_points` at the first validation from `plan_points_from` on with action MSE / floor <= this in every dim (0: no gate)."""
-    point_spread_power: float = 0.0
-    """Export each feature point weighted by (its spread over training frames / the largest)^this (0: unweighted; the paper)."""
+    point_motion_power: float = 0.0
+    """Export each feature point weighted by (its mean motion per step over training episodes / the largest)^this (0: unweighted; the paper)."""
     point_noise: float = 0.0
     """Std of Gaussian noise added to every feature-point coordinate of both frames in training, not validation (0: off; the paper)."""
 
@@ -150,8 +150,8 @@ _PAPER = TrainConfig(
 # plan_points 8 once both joints are learned: more points on the fingertip, at no cost to the
 # arm's pose or the action loss (docs/method.md, findings 21-23). The outer clip at the gradient
 # norm's median (~1) is what lets every seed learn both joints; it slows them, hence 10,000 steps
-# (finding 24). The exported points are weighted by their spread to the 8th power, which makes the
-# served distance the end effector's (finding 28; the power was chosen on training episodes).
+# (finding 24). The exported points are weighted by their motion per step to the 8th power, which
+# makes the served distance the end effector's (finding 28; the power was chosen on training episodes).
 _CPU = TrainConfig(
     preset="cpu",
     steps=10000,
@@ -170,7 +170,7 @@ _CPU = TrainConfig(
     plan_init="zero",
     plan_points=8,
     plan_points_gate=0.05,
-    point_spread_power=8.0,
+    point_motion_power=8.0,
 )
 
 # 1,500 steps: at 600 the first joint was learned by 2 of 4 seeds, at 1,500 by 4 of 4 (~60 CPU s, issue 4).
@@ -181,7 +181,7 @@ _TINY = dataclasses.replace(
     grad_clip=0.0,  # the clip slows learning, and 1,500 steps have none to spare
     plan_points=0,  # its gate would not open in 1,500 steps: off, so tests set plan_points themselves
     plan_points_gate=0.0,
-    point_spread_power=0.0,  # a regression test of learning: it checks the trained points themselves
+    point_motion_power=0.0,  # a regression test of learning: it checks the trained points themselves
     val_every=500,
     val_segments=128,
     log_every=20,
@@ -193,9 +193,9 @@ METHOD_NAMES = ("dpn", "inverse", "vae", "pixel")
 
 # The presets are DPN's. The baselines keep what they were measured with (docs/results.md): the
 # `cpu` preset's steps and clip from before DPN's clip, which was tested on DPN alone, and unweighted
-# points (the spread weights lift DPN's latent, a code of the arm, not the inverse model's: finding 28).
+# points (the motion weights lift DPN's latent, a code of the arm, not the inverse model's: finding 28).
 BASELINE_OVERRIDES: dict[str, dict[str, Any]] = {
-    "cpu": {"steps": 8000, "grad_clip": 0.0, "point_spread_power": 0.0},
+    "cpu": {"steps": 8000, "grad_clip": 0.0, "point_motion_power": 0.0},
 }
 
 

@@ -1,11 +1,12 @@
-"""Serve the feature points that move most: per-point weights fitted on training frames, no labels.
+"""Serve the feature points that move most: per-point weights fitted on training episodes, no labels.
 
 A trained DPN latent on the reacher is a linear code of the arm (docs/method.md, finding 25): each
-feature point follows some point of it, and no point of a 2-link arm moves farther than the
-fingertip, which sweeps the widest ring. Weighting each point by (its spread / the largest
-spread)^power makes the served distance lean on the points that move most over the data, the end
-effector's, with nothing but the training images (finding 28). The weights live in the exported
-encoder (`EncoderConfig.point_weights`); training itself never sees them.
+feature point follows some point of it, and between two poses no point of a 2-link arm moves
+farther than the elbow or the fingertip, the fingertip most often (finding 15). Weighting each
+point by (its mean displacement per step / the largest one)^power makes the served distance lean on
+the points that move most per action, the end effector's, with nothing but the training images
+(finding 28). The weights live in the exported encoder (`EncoderConfig.point_weights`); training
+itself never sees them.
 """
 
 from __future__ import annotations
@@ -20,23 +21,24 @@ from torch import nn
 from metric.encoder import ConvSoftArgmaxEncoder, EncoderConfig
 
 FIT_EPISODES = 400
-"""Training episodes whose frames measure the spread (all of them when there are fewer)."""
+"""Training episodes whose steps measure each point's motion (all of them when there are fewer)."""
 
 
-def fit_frames(images: np.ndarray, train_idx: np.ndarray) -> np.ndarray:
-    """The frames [N, S, S, 3] of up to FIT_EPISODES training episodes, the same ones for a dataset."""
+def fit_episodes(images: np.ndarray, train_idx: np.ndarray) -> np.ndarray:
+    """Frames [E, T+1, S, S, 3] of up to FIT_EPISODES training episodes, the same ones for a dataset."""
     n = min(FIT_EPISODES, len(train_idx))
-    chosen = np.sort(np.random.default_rng(0).choice(train_idx, n, replace=False))
-    return images[chosen].reshape(-1, *images.shape[2:])
+    return images[np.sort(np.random.default_rng(0).choice(train_idx, n, replace=False))]
 
 
 @torch.no_grad()
-def spread_weights(
-    encoder: nn.Module, frames: np.ndarray, power: float, batch_size: int = 256
+def motion_weights(
+    encoder: nn.Module, episodes: np.ndarray, power: float, batch_size: int = 256
 ) -> torch.Tensor:
-    """Per feature point, (RMS distance from its mean position / the largest one) ** power, in (0, 1]."""
-    if len(frames) < 2:
-        raise ValueError(f"{len(frames)} frame: the feature points do not move, no spread to weight by")
+    """Per feature point, (its mean displacement between consecutive frames / the largest) ** power."""
+    n_episodes, length = episodes.shape[:2]
+    if length < 2:
+        raise ValueError(f"episodes of {length} frame: the feature points have no step to move in")
+    frames = episodes.reshape(-1, *episodes.shape[2:])
     was_training = encoder.training
     encoder.eval()
     points = torch.cat(
@@ -46,11 +48,12 @@ def spread_weights(
         ]
     )
     encoder.train(was_training)
-    spread = points.view(len(points), -1, 2).var(dim=0).sum(dim=-1).sqrt()
-    if not torch.isfinite(spread).all() or spread.max() <= 0:
-        raise ValueError("the feature points do not move over the training frames: no spread to weight by")
+    points = points.view(n_episodes, length, -1, 2)
+    motion = (points[:, 1:] - points[:, :-1]).norm(dim=-1).mean(dim=(0, 1))
+    if not torch.isfinite(motion).all() or motion.max() <= 0:
+        raise ValueError("the feature points do not move over the training episodes: no motion to weight by")
     # A point that never moves gets a tiny weight, never 0: every weight stays a positive float32.
-    return (spread / spread.max()).pow(power).clamp_min(1e-12).float()
+    return (motion / motion.max()).pow(power).clamp_min(1e-12).float()
 
 
 def weighted_encoder(

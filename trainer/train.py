@@ -33,7 +33,7 @@ from trainer import distributed
 from trainer.config import METHOD_NAMES, PRESETS, TrainConfig, preset_config
 from trainer.distributed import SINGLE, Rank
 from trainer.methods import Method, MethodUnavailable, build_method, to_batch
-from trainer.point_weights import fit_frames, spread_weights, weighted_encoder
+from trainer.point_weights import fit_episodes, motion_weights, weighted_encoder
 from trainer.run_state import (
     RANKS_JSON,
     STATE_JSON,
@@ -88,16 +88,16 @@ def check_config(config: TrainConfig) -> None:
     ):
         if getattr(config, field) < 1:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 1, got {getattr(config, field)}")
-    for field in ("plan_points", "plan_points_from", "plan_points_gate", "point_noise", "point_spread_power"):
+    for field in ("plan_points", "plan_points_from", "plan_points_gate", "point_noise", "point_motion_power"):
         if getattr(config, field) < 0:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 0, got {getattr(config, field)}")
     points_only = config.encoder.kind == "conv_softargmax" and not config.encoder.head_dim
-    if config.point_spread_power > 0 and not (points_only and config.method in ("dpn", "inverse")):
+    if config.point_motion_power > 0 and not (points_only and config.method in ("dpn", "inverse")):
         raise UsageError(
-            f"--point-spread-power: weights feature points; --method {config.method} has none (use 0)"
+            f"--point-motion-power: weights feature points; --method {config.method} has none (use 0)"
         )
     if config.encoder.point_weights:
-        raise UsageError("--encoder.point-weights: set at export by --point-spread-power, not trained")
+        raise UsageError("--encoder.point-weights: set at export by --point-motion-power, not trained")
     if config.lr <= 0:
         raise UsageError(f"--lr: must be > 0, got {config.lr}")
     if config.huber_delta <= 0:
@@ -169,12 +169,12 @@ def export(
     world_size: int = 1,
     fit: np.ndarray | None = None,
 ) -> Manifest:
-    """Write the trained encoder as the next version of `name`; with `fit` (training frames) and
-    point_spread_power, its points weighted by their spread over those frames (trainer.point_weights)."""
+    """Write the trained encoder as the next version of `name`; with `fit` (training episodes' frames)
+    and point_motion_power, its points weighted by their motion over those steps (trainer.point_weights)."""
     finite = {k: float(v) for k, v in val.items() if math.isfinite(v)}
     encoder, encoder_config = method.encoder, method.encoder_config
-    if config.point_spread_power > 0 and fit is not None:
-        weights = spread_weights(encoder, fit, config.point_spread_power)
+    if config.point_motion_power > 0 and fit is not None:
+        weights = motion_weights(encoder, fit, config.point_motion_power)
         encoder, encoder_config = weighted_encoder(encoder, encoder_config, weights)
     return save_version(
         config.repo, name, encoder, encoder_config, config.method,
@@ -339,7 +339,7 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
     writer.close()
     if not val:  # resumed at --steps exactly: nothing ran, but the version still gets its metrics
         val = validate(method, val_segments, device, floors)
-    fit = fit_frames(episodes["images"], train_idx) if config.point_spread_power > 0 else None
+    fit = fit_episodes(episodes["images"], train_idx) if config.point_motion_power > 0 else None
     manifest = export(method, config, name, dataset, step, val, rank.world_size, fit)
     wall = time.monotonic() - started
     log(f"trained {step} steps in {wall:.0f} s this session")
