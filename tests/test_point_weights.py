@@ -45,9 +45,12 @@ def test_weights_follow_each_points_motion_per_step(reacher: Path) -> None:
     points = points.view(*episodes.shape[:2], -1, 2)
     motion = (points[:, 1:] - points[:, :-1]).norm(dim=-1).mean(dim=(0, 1))
     weights = motion_weights(encoder, episodes, power=3.0)
-    assert weights.shape == (8,) and float(weights.max()) == pytest.approx(1.0)
+    assert weights.shape == (8,)
     assert torch.equal(weights.argsort(), motion.argsort())  # more motion, more weight
-    assert torch.allclose(weights.double(), (motion / motion.max()) ** 3, rtol=1e-5)
+    shape = (motion / motion.max()) ** 3
+    assert torch.allclose(weights.double() / weights.max(), shape, rtol=1e-5)
+    # The summed squared motion per step is kept, so the reward's scale is too.
+    assert float(((weights * motion) ** 2).sum()) == pytest.approx(float((motion**2).sum()), rel=1e-5)
     # Motion is per step within an episode: frames shuffled across episodes would move far more.
     assert not torch.allclose(weights, motion_weights(encoder, episodes.swapaxes(0, 1), power=3.0))
     assert torch.all(motion_weights(encoder, episodes, power=0.0) == 1.0)
@@ -118,7 +121,9 @@ def test_train_exports_motion_weights_and_resume_refits_them(reacher: Path, tmp_
     assert main(train_args(reacher, tmp_path, "--point-motion-power", "6", "--resume")) == 0
     second = load_version(version_path(tmp_path / "models", "reach", 2))
     assert second.manifest.steps_trained == 10
-    assert torch.allclose(second.encoder.point_weights, first.encoder.point_weights**3, rtol=1e-4)
+    first_shape = first.encoder.point_weights / first.encoder.point_weights.max()
+    second_shape = second.encoder.point_weights / second.encoder.point_weights.max()
+    assert torch.allclose(second_shape, first_shape**3, rtol=1e-4)
     assert json.loads((tmp_path / "run" / STATE_JSON).read_text())["step"] == 10
 
 

@@ -150,8 +150,9 @@ _PAPER = TrainConfig(
 # plan_points 8 once both joints are learned: more points on the fingertip, at no cost to the
 # arm's pose or the action loss (docs/method.md, findings 21-23). The outer clip at the gradient
 # norm's median (~1) is what lets every seed learn both joints; it slows them, hence 10,000 steps
-# (finding 24). The exported points are weighted by their motion per step to the 8th power, which
-# makes the served distance the end effector's (finding 28; the power was chosen on training episodes).
+# (finding 24). The exported points are weighted by their motion per step to the 4th power, which
+# makes the served distance the end effector's (finding 28: powers 4-16 rank alike on training
+# episodes; 4 keeps more points in the reward, and SAC ended closer with it than with 8).
 _CPU = TrainConfig(
     preset="cpu",
     steps=10000,
@@ -170,7 +171,7 @@ _CPU = TrainConfig(
     plan_init="zero",
     plan_points=8,
     plan_points_gate=0.05,
-    point_motion_power=8.0,
+    point_motion_power=4.0,
 )
 
 # 1,500 steps: at 600 the first joint was learned by 2 of 4 seeds, at 1,500 by 4 of 4 (~60 CPU s, issue 4).

@@ -34,7 +34,13 @@ def fit_episodes(images: np.ndarray, train_idx: np.ndarray) -> np.ndarray:
 def motion_weights(
     encoder: nn.Module, episodes: np.ndarray, power: float, batch_size: int = 256
 ) -> torch.Tensor:
-    """Per feature point, (its mean displacement between consecutive frames / the largest) ** power."""
+    """Per feature point, (its mean displacement between consecutive frames / the largest) ** power,
+    times one factor that keeps the points' summed squared motion per step what it was unweighted.
+
+    The weights move the latent's motion onto the points that move most; the factor keeps how much
+    it moves in all, so the reward's scale stays: SAC on a reward 9x smaller ended 3x farther from
+    the goal (docs/results.md).
+    """
     n_episodes, length = episodes.shape[:2]
     if length < 2:
         raise ValueError(f"episodes of {length} frame: the feature points have no step to move in")
@@ -53,7 +59,8 @@ def motion_weights(
     if not torch.isfinite(motion).all() or motion.max() <= 0:
         raise ValueError("the feature points do not move over the training episodes: no motion to weight by")
     # A point that never moves gets a tiny weight, never 0: every weight stays a positive float32.
-    return (motion / motion.max()).pow(power).clamp_min(1e-12).float()
+    weights = (motion / motion.max()).pow(power).clamp_min(1e-12)
+    return (weights * ((motion**2).sum() / ((weights * motion) ** 2).sum()).sqrt()).float()
 
 
 def weighted_encoder(
