@@ -45,11 +45,12 @@ def motion_weights(
     if length < 2:
         raise ValueError(f"episodes of {length} frame: the feature points have no step to move in")
     frames = episodes.reshape(-1, *episodes.shape[2:])
+    device = next(encoder.parameters()).device  # a model trained on a GPU is weighted there
     was_training = encoder.training
     encoder.eval()
     points = torch.cat(
         [
-            encoder(torch.from_numpy(frames[i : i + batch_size])).double()
+            encoder(torch.from_numpy(frames[i : i + batch_size]).to(device)).double().cpu()
             for i in range(0, len(frames), batch_size)
         ]
     )
