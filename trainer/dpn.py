@@ -69,9 +69,7 @@ class DPN(Method):
             raise ValueError("latent_action_dim >= 1, n_plan_steps >= 0 and decoder_std > 0 are required")
         points_only = config.encoder.kind == "conv_softargmax" and not config.encoder.head_dim
         if (config.plan_points or config.point_noise) and not points_only:
-            raise ValueError(
-                "plan_points and point_noise need a latent of feature points (conv_softargmax, head_dim 0)"
-            )
+            raise ValueError("plan_points and point_noise need feature points (conv_softargmax, head_dim 0)")
         if config.point_noise < 0:
             raise ValueError("point_noise must be >= 0")
         self.config = config
@@ -317,12 +315,10 @@ class DPN(Method):
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, float]]:
         x_start, x_goal = self.encode_pair(batch)
         if self.config.point_noise:
-            # Feature points are image positions: the encoder cannot scale its way past this noise,
-            # so the actions are best recovered from the points that move most per action, the
-            # fingertip's (docs/method.md, finding 27).
-            sigma = self.config.point_noise
-            x_start = x_start + sigma * torch.randn_like(x_start)
-            x_goal = x_goal + sigma * torch.randn_like(x_goal)
+            # Feature points are image positions, which the encoder cannot rescale past this noise: it
+            # rewards the points that move most per action (docs/method.md, finding 27: it lost).
+            noise = self.config.point_noise
+            x_start, x_goal = (x + noise * torch.randn_like(x) for x in (x_start, x_goal))
         mean, log_std = self.posterior(batch.actions)
         kl = (0.5 * (mean**2 + (2 * log_std).exp() - 1.0) - log_std).sum(dim=(1, 2)).mean()
         if self.config.plan_init == "posterior":
