@@ -150,3 +150,17 @@ def test_bad_point_weight_options_are_refused(
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and field in err and "Traceback" not in err
     assert not (tmp_path / "models").exists()
+
+
+def test_a_run_saved_before_point_weights_existed_is_re_exported_with_them(
+    reacher: Path, tmp_path: Path
+) -> None:
+    assert main(train_args(reacher, tmp_path)) == 0
+    state = tmp_path / "run" / STATE_JSON
+    meta = json.loads(state.read_text())
+    del meta["config"]["encoder"]["point_weights"]  # as states written before the field existed
+    state.write_text(json.dumps(meta))
+    assert main(train_args(reacher, tmp_path, "--point-motion-power", "4", "--resume")) == 0
+    exported = load_version(version_path(tmp_path / "models", "reach", 2))
+    assert exported.manifest.architecture["point_weights"] is True
+    assert exported.manifest.steps_trained == 10
