@@ -185,7 +185,7 @@ def point_norm_table(
     print("|---|---|---|---|")
     for loaded in load_models(args.repo, parse_names(args.names)):
         config = loaded.manifest.encoder_config()
-        if config.kind != "conv_softargmax" or config.head_dim:
+        if not config.feature_points:
             # A linear head (the VAE's) mixes the points: its dims are not (x, y) pairs.
             print(
                 f"| {loaded.manifest.name}:{loaded.manifest.version} | (latent is not feature points) | | |"

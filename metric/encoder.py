@@ -62,8 +62,13 @@ class EncoderConfig:
                 raise ValueError("channels, strides and kernel_size must be positive")
         if self.head_dim < 0:
             raise ValueError(f"head_dim must be >= 0, got {self.head_dim}")
-        if self.point_weights and (self.kind != "conv_softargmax" or self.head_dim):
+        if self.point_weights and not self.feature_points:
             raise ValueError("point_weights needs a latent of feature points (conv_softargmax, head_dim 0)")
+
+    @property
+    def feature_points(self) -> bool:
+        """The latent is the (x, y) feature points themselves: no pixels, no linear head mixing them."""
+        return self.kind == "conv_softargmax" and not self.head_dim
 
     @property
     def latent_dim(self) -> int:

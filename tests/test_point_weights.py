@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 
 import sim.collect
 from dpn.cli import main as dpn_main
@@ -78,8 +79,6 @@ def test_weighted_encoder_scales_each_point_and_round_trips(reacher: Path, tmp_p
     with torch.no_grad():
         assert torch.equal(loaded.encoder(frames), scaled)
     # The weights are in the weights file, so its sha256 covers them: a changed weight is refused.
-    from safetensors.torch import load_file, save_file
-
     tensors = load_file(str(folder / "encoder.safetensors"))
     tensors["point_weights"] = torch.ones(8)
     save_file(tensors, str(folder / "encoder.safetensors"))

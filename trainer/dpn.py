@@ -67,8 +67,7 @@ class DPN(Method):
         super().__init__()
         if config.latent_action_dim < 1 or config.n_plan_steps < 0 or config.decoder_std <= 0:
             raise ValueError("latent_action_dim >= 1, n_plan_steps >= 0 and decoder_std > 0 are required")
-        points_only = config.encoder.kind == "conv_softargmax" and not config.encoder.head_dim
-        if (config.plan_points or config.point_noise) and not points_only:
+        if (config.plan_points or config.point_noise) and not config.encoder.feature_points:
             raise ValueError("plan_points and point_noise need feature points (conv_softargmax, head_dim 0)")
         if config.point_noise < 0:
             raise ValueError("point_noise must be >= 0")

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from metric.encoder import ConvSoftArgmaxEncoder, EncoderConfig
+from trainer.metric_scores import embed
 
 FIT_EPISODES = 400
 """Training episodes whose steps measure each point's motion (all of them when there are fewer)."""
@@ -44,16 +45,9 @@ def motion_weights(
     n_episodes, length = episodes.shape[:2]
     if length < 2:
         raise ValueError(f"episodes of {length} frame: the feature points have no step to move in")
-    frames = episodes.reshape(-1, *episodes.shape[2:])
-    device = next(encoder.parameters()).device  # a model trained on a GPU is weighted there
+    device = str(next(encoder.parameters()).device)  # a model trained on a GPU is weighted there
     was_training = encoder.training
-    encoder.eval()
-    points = torch.cat(
-        [
-            encoder(torch.from_numpy(frames[i : i + batch_size]).to(device)).double().cpu()
-            for i in range(0, len(frames), batch_size)
-        ]
-    )
+    points = embed(encoder, episodes.reshape(-1, *episodes.shape[2:]), batch_size, device).double()
     encoder.train(was_training)
     points = points.view(n_episodes, length, -1, 2)
     motion = (points[:, 1:] - points[:, :-1]).norm(dim=-1).mean(dim=(0, 1))
@@ -68,7 +62,7 @@ def weighted_encoder(
     encoder: nn.Module, config: EncoderConfig, weights: torch.Tensor
 ) -> tuple[ConvSoftArgmaxEncoder, EncoderConfig]:
     """A copy of `encoder` whose output points are scaled by `weights` [C], and its config."""
-    if not isinstance(encoder, ConvSoftArgmaxEncoder) or config.head_dim:
+    if not isinstance(encoder, ConvSoftArgmaxEncoder) or not config.feature_points:
         raise ValueError("point weights need a latent of feature points (conv_softargmax, head_dim 0)")
     weighted_config = dataclasses.replace(config, point_weights=True)
     out = ConvSoftArgmaxEncoder(weighted_config)

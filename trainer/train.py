@@ -91,8 +91,8 @@ def check_config(config: TrainConfig) -> None:
     for field in ("plan_points", "plan_points_from", "plan_points_gate", "point_noise", "point_motion_power"):
         if getattr(config, field) < 0:
             raise UsageError(f"--{field.replace('_', '-')}: must be >= 0, got {getattr(config, field)}")
-    points_only = config.encoder.kind == "conv_softargmax" and not config.encoder.head_dim
-    if config.point_motion_power > 0 and not (points_only and config.method in ("dpn", "inverse")):
+    feature_points = config.encoder.feature_points and config.method in ("dpn", "inverse")  # VAE: a head
+    if config.point_motion_power > 0 and not feature_points:
         raise UsageError(
             f"--point-motion-power: weights feature points; --method {config.method} has none (use 0)"
         )
