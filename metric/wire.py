@@ -13,14 +13,14 @@ Every decoder raises `WireError` (a ValueError) whose message names what is wron
 
 from __future__ import annotations
 
-import ast
 import base64
 import binascii
 import io
 import json
 import math
+import re
 import struct
-from typing import Any
+from typing import Any, NoReturn, cast
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -58,7 +58,7 @@ class WireError(ValueError):
 
 def encode_npy(array: np.ndarray) -> bytes:
     """`array` as npy version 1.0 bytes (C order, little-endian)."""
-    array = np.ascontiguousarray(array)
+    array = np.asarray(array)  # not ascontiguousarray: that makes a 0-d array 1-d; tobytes orders it
     descr = str(np.lib.format.dtype_to_descr(array.dtype.newbyteorder("<")))
     if descr not in NPY_DTYPES:
         raise WireError(f"dtype {array.dtype} cannot be sent; use one of {sorted(NPY_DTYPES)}")
@@ -69,6 +69,113 @@ def encode_npy(array: np.ndarray) -> bytes:
     header += " " * (-total % 64) + "\n"
     data = array.astype(NPY_DTYPES[descr], copy=False).tobytes(order="C")
     return NPY_MAGIC + bytes((1, 0)) + struct.pack("<H", len(header)) + header.encode("latin1") + data
+
+
+# The header is parsed by hand, not with ast.literal_eval: on CPython 3.11 the AST constructor keeps its
+# recursion depth in interpreter-wide state, so AST work in another thread (or in a __del__ the GC runs
+# mid-parse) makes literal_eval raise "SystemError: AST constructor recursion depth mismatch"
+# (python/cpython#106905), a random HTTP 500 under load. This grammar is only what numpy writes:
+# a dict of quoted-string keys whose values are strings, True/False, decimal ints or flat tuples.
+
+# No escapes in strings (no dtype needs one). A word is classified by `_HeaderParser.scalar`, so 0x10,
+# 1_000, 1e3, None or b'' reach it whole and are refused by name; any other non-space character is bad.
+_TOKEN = re.compile(r"""'[^'\\\n]*'|"[^"\\\n]*"|[-+.0-9A-Za-z_]+|[{}()\[\]:,]|(?P<bad>[^ \t\n\r\f\v])""")
+_INT = re.compile(r"-?(?:0|[1-9][0-9]*)")
+_MAX_DIGITS = 19  # past any real dim, and keeps every message that shows a shape short
+
+_Scalar = str | int  # bool is an int
+_Value = _Scalar | tuple[_Scalar, ...] | list[_Scalar]
+
+
+def _clip(value: object, limit: int = 60) -> str:
+    """repr(value), cut to `limit` characters: a message never echoes much of a client's bytes."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _show(token: str) -> str:
+    return _clip(token, 30) if token else "the end"
+
+
+class _HeaderParser:
+    """Recursive descent over the tokens of one npy header dict."""
+
+    def __init__(self, text: str) -> None:
+        self.tokens: list[tuple[int, str]] = []
+        for match in _TOKEN.finditer(text):
+            if match.lastgroup == "bad":
+                char = match.group()
+                what = "unterminated or escaped string" if char in "'\"" else f"unexpected {char!r}"
+                self.fail(what, match.start())
+            self.tokens.append((match.start(), match.group()))
+        self.tokens.append((len(text), ""))  # the end, so a lookahead never runs off the list
+        self.index = 0
+
+    @staticmethod
+    def fail(what: str, pos: int) -> NoReturn:
+        raise WireError(f"npy header is not a Python literal dict ({what} at character {pos})")
+
+    def peek(self) -> str:
+        return self.tokens[self.index][1]
+
+    def take(self, expected: str | None = None) -> str:
+        pos, token = self.tokens[self.index]
+        if expected is not None and token != expected:
+            self.fail(f"expected {expected!r}, found {_show(token)}", pos)
+        self.index += 1
+        return token
+
+    def header(self) -> dict[str, _Value]:
+        self.take("{")
+        fields: dict[str, _Value] = {}
+        while self.peek() != "}":
+            pos, key = self.tokens[self.index]
+            if key[:1] not in ("'", '"'):
+                self.fail(f"a key must be a quoted string, found {_show(key)}", pos)
+            self.index += 1
+            if key[1:-1] in fields:
+                raise WireError(f"npy header repeats the key {_clip(key[1:-1], 30)}")
+            self.take(":")
+            fields[key[1:-1]] = self.value()
+            if self.peek() != "}":
+                self.take(",")
+        self.take("}")
+        pos, rest = self.tokens[self.index]
+        if rest:
+            self.fail(f"{_show(rest)} after the closing brace", pos)
+        return fields
+
+    def value(self) -> _Value:
+        if self.peek() not in ("(", "["):
+            return self.scalar()
+        close = ")" if self.take() == "(" else "]"
+        items: list[_Scalar] = []
+        comma = False
+        while self.peek() != close:
+            if self.peek() in ("(", "[", "{"):
+                self.fail("nested containers are not accepted", self.tokens[self.index][0])
+            items.append(self.scalar())
+            if self.peek() != close:
+                self.take(",")
+                comma = True
+        self.take(close)
+        if close == "]":
+            return items
+        # As in Python, "(5)" is the int 5: only a comma makes a one-item tuple.
+        return items[0] if len(items) == 1 and not comma else tuple(items)
+
+    def scalar(self) -> _Scalar:
+        pos, token = self.tokens[self.index]
+        self.index += 1
+        if token[:1] in ("'", '"'):
+            return token[1:-1]
+        if token in ("True", "False"):
+            return token == "True"
+        if _INT.fullmatch(token):
+            if len(token.lstrip("-")) > _MAX_DIGITS:
+                self.fail(f"an integer of more than {_MAX_DIGITS} digits", pos)
+            return int(token)
+        self.fail(f"expected a quoted string, True, False or a decimal integer, found {_show(token)}", pos)
 
 
 def decode_npy(data: bytes) -> np.ndarray:
@@ -90,17 +197,15 @@ def decode_npy(data: bytes) -> np.ndarray:
         raise WireError("npy header is truncated")
     try:
         text = data[start : start + header_len].decode("utf-8" if major == 3 else "latin1")
-        # literal_eval builds only literals (dict, str, bool, tuple, int): nothing can execute.
-        header = ast.literal_eval(text)
-    # TypeError: a literal that cannot be built, e.g. a dict with a list as a key ({[]: 1}).
-    except (UnicodeDecodeError, ValueError, TypeError, SyntaxError, MemoryError, RecursionError) as exc:
-        raise WireError(f"npy header is not a Python literal dict ({exc})") from exc
-    if not isinstance(header, dict) or set(header) != {"descr", "fortran_order", "shape"}:
+    except UnicodeDecodeError as exc:
+        raise WireError(f"npy header is not UTF-8 ({exc.reason} at byte {exc.start})") from exc
+    header = _HeaderParser(text).header()
+    if set(header) != {"descr", "fortran_order", "shape"}:
         raise WireError("npy header must be a dict with exactly the keys descr, fortran_order and shape")
     descr, fortran, shape = header["descr"], header["fortran_order"], header["shape"]
     if not isinstance(descr, str) or descr not in NPY_DTYPES:
         raise WireError(
-            f"npy dtype {descr!r} is not accepted; use one of {sorted(NPY_DTYPES)} (images: '|u1')"
+            f"npy dtype {_clip(descr)} is not accepted; use one of {sorted(NPY_DTYPES)} (images: '|u1')"
         )
     if fortran is not False:
         raise WireError("npy fortran_order must be False (C order)")
@@ -109,13 +214,19 @@ def decode_npy(data: bytes) -> np.ndarray:
         or len(shape) > MAX_NDIM
         or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
     ):
-        raise WireError(f"npy shape must be a tuple of at most {MAX_NDIM} non-negative ints, got {shape!r}")
+        raise WireError(
+            f"npy shape must be a tuple of at most {MAX_NDIM} non-negative ints, got {_clip(shape)}"
+        )
+    dims = cast(tuple[int, ...], shape)
     dtype = NPY_DTYPES[descr]
-    expected = math.prod(shape) * dtype.itemsize
+    expected = math.prod(dims) * dtype.itemsize
     body = memoryview(data)[start + header_len :]
     if len(body) != expected:
-        raise WireError(f"npy data is {len(body)} bytes but shape {list(shape)} of {descr} needs {expected}")
-    return np.frombuffer(body, dtype=dtype).reshape(shape)
+        raise WireError(f"npy data is {len(body)} bytes but shape {list(dims)} of {descr} needs {expected}")
+    try:
+        return np.frombuffer(body, dtype=dtype).reshape(dims)
+    except ValueError as exc:  # a zero-size shape whose other dims are past what numpy can index
+        raise WireError(f"npy shape {list(dims)} is impossibly large") from exc
 
 
 # ---------------------------------------------------------------- images
@@ -141,12 +252,22 @@ def encode_png(image: np.ndarray) -> str:
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
+# Pillow's messages can hold reprs like <_io.BytesIO object at 0x7f...>: an address is no business of a
+# client, and the reason stays short.
+_REPR = re.compile(r"\s*(?:<[^<>]*>|\b0x[0-9a-fA-F]{6,}\b)")
+
+
+def _reason(exc: Exception) -> str:
+    text = _REPR.sub("", str(exc)).strip() or type(exc).__name__
+    return text if len(text) <= 100 else text[:97] + "..."
+
+
 def decode_png(text: str, what: str = "image") -> np.ndarray:
     """A base64 PNG string into uint8 [H, W, 3]; only 8-bit RGB PNGs are accepted."""
     try:
         raw = base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError) as exc:
-        raise WireError(f"{what} is not valid base64 ({exc})") from exc
+        raise WireError(f"{what} is not valid base64 ({_reason(exc)})") from exc
     try:
         with Image.open(io.BytesIO(raw), formats=["PNG"]) as img:
             if max(img.size) > MAX_PNG_SIDE:
@@ -165,7 +286,7 @@ def decode_png(text: str, what: str = "image") -> np.ndarray:
     except WireError:
         raise
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
-        raise WireError(f"{what} is not a decodable PNG ({exc})") from exc
+        raise WireError(f"{what} is not a decodable PNG ({_reason(exc)})") from exc
     return array
 
 
