@@ -8,9 +8,11 @@ own log, and an interrupted experiment leaves per-run files that the next invoca
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -68,9 +70,9 @@ class ExperimentConfig:
     """Env steps of every SAC run."""
     transport: Literal["zenoh", "http"] = "zenoh"
     """How SAC runs get their rewards from the service."""
-    reward_transform: Literal["paper", "neg-distance"] = "paper"
-    """SAC's reward from the service's reply for every learned metric: 'paper' (-exp(distance), as the
-    paper) or 'neg-distance' (-distance); the oracle keeps the env's reward."""
+    reward_transform: Literal["paper", "neg-distance"] | None = None
+    """SAC's reward for every learned metric: each model's served one (default), or ask for 'paper'
+    (-exp(distance)) or 'neg-distance' (-distance); the oracle keeps the env's reward."""
     learning_starts: int = 100
     """Random steps before SAC's first update (SB3's default: 100)."""
     train_freq: int = 1
@@ -220,23 +222,82 @@ def dpn_command(*args: str) -> list[str]:
 
 @dataclass
 class Job:
-    """One subprocess of a stage; `progress` says how many of its `total` units (steps) are done."""
+    """One subprocess of a stage; `progress` says how many of its `total` units (steps) are done.
+
+    `progress` is None for a job that reports none (`dpn collect`): the status line then shows its name
+    alone rather than a 0/total that never moves. `kind` groups jobs that go at one pace (a SAC run's
+    method), so a waiting job's duration is guessed from its own kind's, not from a quicker kind's.
+    """
 
     name: str
     command: list[str]
     log: Path
     total: float
-    progress: Callable[[], float]
+    progress: Callable[[], float] | None
+    kind: str = ""
     started: float = 0.0
     seconds: float = 0.0
     returncode: int | None = None
     process: subprocess.Popen[bytes] | None = dataclasses.field(default=None, repr=False)
 
+    def __post_init__(self) -> None:
+        self.kind = self.kind or self.name
+
+    def done_units(self) -> float | None:
+        return None if self.progress is None else min(max(self.progress(), 0.0), self.total)
+
+
+class JobState(NamedTuple):
+    """A job as the ETA sees it: plain numbers, so the estimate is tested without processes or sleeps."""
+
+    kind: str
+    total: float
+    progress: float  # units done
+    elapsed: float | None  # seconds since it started (its whole run once finished); None: still waiting
+    finished: bool = False
+
+
+def stage_eta(jobs: Sequence[JobState], width: int) -> float:
+    """Seconds until the stage's last job ends, or inf while nothing has been measured to go on.
+
+    Jobs of one stage go at very different paces (the pixel baseline "trains" at once beside dpn; an
+    oracle SAC run makes no service calls), so one stage-wide rate lets the quick jobs promise the slow
+    ones' time away. A running job is extrapolated at its own pace, a waiting one at the median pace of
+    its kind (else of every measured job), and the work left is list-scheduled on `width` slots the way
+    JobPool starts it: running jobs first, then the waiting ones in order, each on the first free slot.
+    """
+    paces: dict[str, list[float]] = {}
+    for job in jobs:
+        if job.elapsed is not None and job.progress > 0:
+            paces.setdefault(job.kind, []).append(job.elapsed / job.progress)
+    measured = [p for kind in paces.values() for p in kind]
+    fallback = statistics.median(measured) if measured else math.inf
+
+    def seconds(units: float, pace: float) -> float:
+        return 0.0 if units <= 0 else units * pace  # 0 * inf is nan: nothing left costs 0 at any pace
+
+    slots: list[float] = []
+    waiting: list[float] = []
+    for job in jobs:
+        if job.finished:
+            continue
+        pace = statistics.median(paces[job.kind]) if job.kind in paces else fallback
+        if job.elapsed is None:
+            waiting.append(seconds(job.total, pace))
+        else:
+            own = job.elapsed / job.progress if job.progress > 0 else pace
+            slots.append(seconds(job.total - job.progress, own))
+    slots += [0.0] * (max(1, width) - len(slots))
+    heapq.heapify(slots)
+    for duration in waiting:
+        heapq.heappush(slots, heapq.heappop(slots) + duration)
+    return max(slots)
+
 
 def _duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
-    seconds = int(seconds)
+    seconds = round(seconds)  # to the nearest: 125.99999 s of float pace reads 2m06s, not 2m05s
     return (
         f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
         if seconds >= 3600
@@ -253,7 +314,6 @@ class JobPool:
     def run(self, jobs: Sequence[Job], on_done: Callable[[Job], str] | None = None) -> list[Job]:
         """Run every job; returns them with return codes. On Ctrl-C the running ones are terminated."""
         waiting, running, finished = list(jobs), [], []  # type: ignore[var-annotated]
-        total = sum(j.total for j in jobs)
         started = time.monotonic()
         last_report = started
         try:
@@ -285,7 +345,7 @@ class JobPool:
                 now = time.monotonic()
                 if running and now - last_report >= self.every:
                     last_report = now
-                    self.say(self._status(finished, running, waiting, total, now - started))
+                    self.say(self._status(finished, running, waiting, now, now - started))
         except BaseException:
             for job in running:
                 if job.process is not None and job.process.poll() is None:
@@ -300,13 +360,20 @@ class JobPool:
         return finished
 
     def _status(
-        self, finished: list[Job], running: list[Job], waiting: list[Job], total: float, elapsed: float
+        self, finished: list[Job], running: list[Job], waiting: list[Job], now: float, elapsed: float
     ) -> str:
-        done_units = sum(j.total for j in finished) + sum(min(j.progress(), j.total) for j in running)
-        rate = done_units / elapsed if elapsed > 0 else 0.0
-        eta = (total - done_units) / rate if rate > 0 else math.inf
-        parts = ", ".join(f"{j.name} {j.progress():.0f}/{j.total:.0f}" for j in running)
+        states, parts = [], []
+        for job in finished:
+            # A job that ended well did all its units, whatever its last progress report said.
+            did = job.total if job.returncode == 0 else (job.done_units() or 0.0)
+            states.append(JobState(job.kind, job.total, did, job.seconds, finished=True))
+        for job in running:
+            units = job.done_units()  # read once: the line and the estimate see the same number
+            states.append(JobState(job.kind, job.total, units or 0.0, now - job.started))
+            parts.append(job.name if units is None else f"{job.name} {units:.0f}/{job.total:.0f}")
+        states += [JobState(job.kind, job.total, 0.0, None) for job in waiting]
+        eta = stage_eta(states, self.width)
         return (
-            f"[{self.stage}] {len(finished)} done, {len(running)} running ({parts}), {len(waiting)} waiting; "
-            f"elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
+            f"[{self.stage}] {len(finished)} done, {len(running)} running ({', '.join(parts)}), "
+            f"{len(waiting)} waiting; elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
         )
