@@ -66,4 +66,5 @@ def join_rewards(parts: list[RewardResult]) -> RewardResult:
         np.concatenate([p.distances for p in parts]),
         parts[0].model,
         parts[0].version,
+        parts[0].transform,
     )

@@ -88,3 +88,12 @@ def model_image_size(client: ModelReader, model: str | None, version: int | None
             f"{[v.version for v in info.versions if v.loaded]}"
         )
     return int(row.manifest["input"]["image_size"])
+
+
+def served_transform(client: ModelReader, model: str | None, version: int | None) -> str:
+    """The reward transform a model version serves by default (its manifest's; "paper" before the field)."""
+    info = client.model_info(model)
+    wanted = version or info.active
+    row = info.version(wanted) if wanted is not None else None
+    manifest = row.manifest if row is not None else None
+    return str((manifest or {}).get("reward_transform", "paper"))

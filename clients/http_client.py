@@ -20,6 +20,7 @@ import numpy as np
 
 from clients.chunking import BatchLimit, join_embeddings, join_rewards
 from clients.results import (
+    UNNAMED_TRANSFORM,
     BadRequest,
     ClientError,
     EmbedResult,
@@ -181,8 +182,11 @@ class RewardClient:
         goal_image: Any = None,
         model: str | None = None,
         version: int | None = None,
+        reward_transform: str | None = None,
     ) -> RewardResult:
-        """DPN rewards and distances of images against a registered goal or a goal image."""
+        """DPN rewards and distances of images against a registered goal or a goal image.
+
+        `reward_transform`: "neg-distance" or "paper"; None takes the model's (docs/wire.md)."""
         if (goal_id is None) == (goal_image is None):
             raise BadRequest("give exactly one of goal_id and goal_image")
         batch = as_images(images)
@@ -190,7 +194,7 @@ class RewardClient:
         model = model or self.model
 
         def call(chunk: np.ndarray, version: int | None) -> RewardResult:
-            return self._reward_once(chunk, goal_id, goal, model, version)
+            return self._reward_once(chunk, goal_id, goal, model, version, reward_transform)
 
         return self.limit.chunked(call, batch, version or self.version, join_rewards)
 
@@ -201,9 +205,10 @@ class RewardClient:
         goal: np.ndarray | None,
         model: str | None,
         version: int | None,
+        transform: str | None,
     ) -> RewardResult:
         if self.encoding == "npy":
-            params = _params(model=model, version=version, goal_id=goal_id)
+            params = _params(model=model, version=version, goal_id=goal_id, reward_transform=transform)
             if goal is not None:
                 # The goal rides as the last row (the server's goal_in_batch form).
                 batch = np.concatenate([batch, goal[None]])
@@ -213,10 +218,11 @@ class RewardClient:
             )
             rows = _npy_reply(response)
             rewards, distances = rows[:, 0].copy(), rows[:, 1].copy()
+            served_transform = response.headers.get("x-reward-transform", UNNAMED_TRANSFORM)
         else:
             body: dict[str, Any] = {
                 "images": [encode_png(i) for i in batch],
-                **_params(model=model, version=version),
+                **_params(model=model, version=version, reward_transform=transform),
             }
             if goal is None:
                 body["goal_id"] = goal_id
@@ -226,8 +232,9 @@ class RewardClient:
             data = response.json()
             rewards = np.asarray(data["rewards"], dtype=np.float32)
             distances = np.asarray(data["distances"], dtype=np.float32)
+            served_transform = str(data.get("reward_transform", UNNAMED_TRANSFORM))
         name, served = _served(response)
-        return RewardResult(rewards, distances, name, served)
+        return RewardResult(rewards, distances, name, served, served_transform)
 
     # ------------------------------------------------------------ goals
 

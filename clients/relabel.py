@@ -7,7 +7,8 @@ at 64x64, so size the buffer to what memory allows). SB3 calls the callback afte
 the transition is stored, so when the wrapper reports a new version the rows in the buffer are all from
 the old one: they are re-rewarded with the new version (pinned, in chunks of `chunk` images), and the
 new step's own reward, already from the new version, is stored after them. Relabelled rewards go
-through the wrapper's reward transform (`paper` or `neg-distance`), like the rewards it steps with.
+under the wrapper's reward transform (the model's served one, or the one it asks for), like the
+rewards it steps with.
 """
 
 from __future__ import annotations

@@ -17,10 +17,15 @@ class EmbedResult(NamedTuple):
 
 
 class RewardResult(NamedTuple):
-    rewards: FloatArray  # float32 [N]: -exp(distances)
+    rewards: FloatArray  # float32 [N]: the served reward of each distance, under `transform`
     distances: FloatArray  # float32 [N]: Huber distance to the goal in latent space
     model: str
     version: int
+    transform: str  # "neg-distance" (-d) or "paper" (-exp(d)), as the reply names it
+
+
+# A reply that names no transform came from a server older than the field, which served -exp(d).
+UNNAMED_TRANSFORM = "paper"
 
 
 class VersionInfo(NamedTuple):

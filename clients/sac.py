@@ -7,9 +7,9 @@ metric, computed on rendered frames against the task's goal image. Progress is j
 and TensorBoard (both CSVs are flushed row by row, for whoever watches a run), and the final
 evaluation to `result.json`.
 
-`--reward-transform`: the service replies with the paper's reward, -exp(Huber distance), and the
-distance; `paper` trains on the former, `neg-distance` on -distance (see clients/wrappers.py for why:
-the exponential of a DPN's distances, ~8-13, is too large a reward for SAC). The oracle ignores it.
+`--reward-transform`: by default SAC trains on the reward as the model serves it (-distance for
+models exported today; docs/service.md, "The served reward"); `paper` (-exp(Huber distance)) or
+`neg-distance` asks the service for that one instead. The oracle ignores it.
 """
 
 from __future__ import annotations
@@ -28,14 +28,15 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv
 
-from clients.envs import make_vec_env, model_image_size, register_goal
+from clients.envs import make_vec_env, model_image_size, register_goal, served_transform
 from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.results import ClientError
 from clients.sac_callbacks import DISTRACTOR, EpisodeLog, Evaluation
 from clients.sim_worker import Config as WorkerConfig
 from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
-from clients.wrappers import EnvRewardVecEnv, NegDistanceVecEnv, RewardTransform, ServiceRewardVecEnv
+from clients.wrappers import DistanceRewardVecEnv, EnvRewardVecEnv, ServiceRewardVecEnv
+from metric.reward import RewardTransform
 
 log = logging.getLogger("clients.sac")
 
@@ -56,8 +57,8 @@ class Config:
     """Pin this version (default: pin the version active at start)."""
     follow_active: bool = False
     """Follow the active version instead; on a change, relabel the replay buffer (in-learner envs only)."""
-    reward_transform: RewardTransform = "paper"
-    """SAC's reward from each reply: 'paper' (-exp(distance), as served) or 'neg-distance' (-distance)."""
+    reward_transform: RewardTransform | None = None
+    """SAC's reward: the model's served one (default), or ask for 'paper' (-exp(distance)) or 'neg-distance' (-distance)."""
     steps: int = 20_000
     """Env steps to train for (summed over envs)."""
     n_envs: int = 1
@@ -135,9 +136,9 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
             venv.close()  # the workers exit on close
             raise
         venv.pin(pinned)
-        if config.reward != "env" and config.reward_transform == "neg-distance":
-            # The workers send the paper's reward and the distance; the learner picks.
-            return NegDistanceVecEnv(venv), None
+        if config.reward != "env" and config.reward_transform is not None:
+            # The workers send the model's served reward and the distance; the learner picks.
+            return DistanceRewardVecEnv(venv, config.reward_transform), None
         return venv, None
     if oracle:
         return EnvRewardVecEnv(make_vec_env(config.env, config.task, 64, config.n_envs, render=False)), None
@@ -233,6 +234,10 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
         session = zenoh.open(zenoh_config("peer", connect=config.zenoh_connect, multicast_scouting=False))
     client = None if config.reward == "env" else reward_client(config, session)
     venv, wrapper = build_env(config, client, session)
+    # What SAC's reward is, for result.json: the env's (None), the one asked for, or the model's.
+    transform: str | None = None if client is None else config.reward_transform
+    if client is not None and transform is None:
+        transform = served_transform(client, config.model, config.version or client.active_version())
     started = time.monotonic()
     with (
         open(config.out / "train.csv", "w", newline="") as train_file,
@@ -283,7 +288,7 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
             config.env,
             config.task,
             config.reward,
-            "env reward" if config.reward == "env" else config.reward_transform,
+            transform or "env reward",
             config.steps,
         )
         episodes = EpisodeLog(train_writer, train_file.flush)
@@ -302,7 +307,8 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
         "seconds": round(time.monotonic() - started, 1),
         "model_version": version(),
         # None for the oracle: the env's own reward, no transform.
-        "reward_transform": None if config.reward == "env" else config.reward_transform,
+        "reward_transform": transform,
+        "reward_transform_asked": config.reward_transform,
         "relabels": [r._asdict() for r in relabeler.relabels] if relabeler else [],
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()},
     }

@@ -12,48 +12,41 @@ two metrics. With `follow_active=True` it sends unpinned requests; when a reply 
 wrapper's `on_version_change` hooks run (`clients.relabel.ReplayRelabeler` uses that to recompute the
 replay buffer's rewards). Every step's version is kept in `info["model_version"]` and `version_log`.
 
-Reward transform: every reply carries both the paper's reward, -exp(Huber distance), and the distance
-itself. `transform="paper"` hands the learner the former (faithful to the paper); `"neg-distance"`
-hands it -distance from the same reply. Why both: the exponential is only a usable reward when the
-metric's distances are O(1); a DPN encoder's feature points give distances of ~8-13 between reacher
-frames, i.e. rewards of -3e3..-6e5 per step, on which SAC does not learn (measured with `dpn demo`).
-Whatever the transform, `info["service_reward"]` keeps the paper's reward and `info["dpn_distance"]`
-the distance.
+Reward transform: the service serves each model's reward, -distance for models exported today
+(`"neg-distance"`) or the paper's -exp(distance) (`"paper"`), as its manifest says (docs/service.md,
+"The served reward"). `transform=None` hands the learner the reward as served; `"paper"` or
+`"neg-distance"` asks the service for that one instead. Every reply also carries the distance:
+`info["service_reward"]` keeps the reward the learner got, `info["dpn_distance"]` the distance.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any, Literal, Protocol, SupportsFloat, get_args
+from typing import Any, Protocol, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from clients.results import RewardResult
+from metric.reward import REWARD_TRANSFORMS, RewardTransform, reward_from_distance
 
 log = logging.getLogger("clients.wrappers")
 
 IMAGE_KEY = "image"
 DISTANCE_KEY = "dpn_distance"
 
-RewardTransform = Literal["paper", "neg-distance"]
-REWARD_TRANSFORMS: tuple[str, ...] = get_args(RewardTransform)
 
-
-def check_transform(transform: str) -> RewardTransform:
-    if transform not in REWARD_TRANSFORMS:
-        raise ValueError(f"reward transform must be one of {', '.join(REWARD_TRANSFORMS)}, got {transform!r}")
-    return transform  # type: ignore[return-value]
-
-
-def transformed_rewards(result: RewardResult, transform: RewardTransform) -> np.ndarray:
-    """float32 [N]: the learner's rewards from one reply (`paper`: the served reward; else -distance)."""
-    if transform == "paper":
-        return np.asarray(result.rewards, dtype=np.float32)
-    return -np.asarray(result.distances, dtype=np.float32)
+def check_transform(transform: str | None) -> RewardTransform | None:
+    """`transform` if it is None (the model's) or one the service knows; ValueError naming them."""
+    if transform is not None and transform not in REWARD_TRANSFORMS:
+        raise ValueError(
+            f"reward transform must be one of {', '.join(REWARD_TRANSFORMS)} or None, got {transform!r}"
+        )
+    return transform
 
 
 class RewardSource(Protocol):
@@ -67,6 +60,7 @@ class RewardSource(Protocol):
         goal_image: Any = None,
         model: str | None = None,
         version: int | None = None,
+        reward_transform: str | None = None,
     ) -> RewardResult: ...
 
     def active_version(self, name: str | None = None) -> int: ...
@@ -126,8 +120,8 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
     """A gymnasium env whose reward is the service's reward of its rendered frame for `goal_id`.
 
     `info` keeps the env's own reward (`env_reward`), `goal_distance` (from the env) and gains
-    `model_version`, `service_reward` (the paper's reward) and `dpn_distance` (the latent distance behind
-    it). The returned reward is per `transform` (see the module docstring). One request per step.
+    `model_version`, `service_reward` (the reward returned) and `dpn_distance` (the latent distance behind
+    it). The reward is per `transform` (see the module docstring). One request per step.
     """
 
     def __init__(
@@ -138,7 +132,7 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
         *,
         version: int | None = None,
         follow_active: bool = False,
-        transform: RewardTransform = "paper",
+        transform: RewardTransform | None = None,
     ) -> None:
         super().__init__(env)
         self.client = client
@@ -150,7 +144,10 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
         obs, env_reward, terminated, truncated, info = self.env.step(action)
         frame = self.env.render()
         result = self.client.reward(
-            np.asarray(frame)[None], goal_id=self.goal_id, version=self.versions.pinned
+            np.asarray(frame)[None],
+            goal_id=self.goal_id,
+            version=self.versions.pinned,
+            reward_transform=self.transform,
         )
         self.versions.saw(result.version)
         info.update(
@@ -159,7 +156,7 @@ class ServiceReward(gym.Wrapper[Any, Any, Any, Any]):
             service_reward=float(result.rewards[0]),
             dpn_distance=float(result.distances[0]),
         )
-        return obs, float(transformed_rewards(result, self.transform)[0]), terminated, truncated, info
+        return obs, float(result.rewards[0]), terminated, truncated, info
 
 
 class ServiceRewardVecEnv(VecEnvWrapper):
@@ -173,7 +170,7 @@ class ServiceRewardVecEnv(VecEnvWrapper):
         goal_id: registered goal all envs are rewarded against.
         version: pin this version (default: the one active now) ...
         follow_active: ... or follow the active version (then relabel a replay buffer on a change).
-        transform: `paper` (the served reward) or `neg-distance` (-distance from the same reply).
+        transform: None (the model's served reward), or `paper` / `neg-distance` asked of the service.
     """
 
     def __init__(
@@ -184,7 +181,7 @@ class ServiceRewardVecEnv(VecEnvWrapper):
         *,
         version: int | None = None,
         follow_active: bool = False,
-        transform: RewardTransform = "paper",
+        transform: RewardTransform | None = None,
     ) -> None:
         super().__init__(venv)
         self.client = client
@@ -218,7 +215,9 @@ class ServiceRewardVecEnv(VecEnvWrapper):
             raise ValueError(
                 "an env's info has no 'image': wrap each env in clients.wrappers.FrameInInfo"
             ) from None
-        result = self.client.reward(images, goal_id=self.goal_id, version=self.versions.pinned)
+        result = self.client.reward(
+            images, goal_id=self.goal_id, version=self.versions.pinned, reward_transform=self.transform
+        )
         self.requests += 1
         if len(result.rewards) != self.num_envs:
             raise RuntimeError(f"the service sent {len(result.rewards)} rewards for {self.num_envs} images")
@@ -229,20 +228,29 @@ class ServiceRewardVecEnv(VecEnvWrapper):
             info["model_version"] = result.version
             info["service_reward"] = float(result.rewards[i])
             info[DISTANCE_KEY] = float(result.distances[i])
-        return obs, transformed_rewards(result, self.transform), dones, infos
+        return obs, np.asarray(result.rewards, dtype=np.float32), dones, infos
 
     def rewards_for(self, images: np.ndarray, version: int) -> np.ndarray:
         """This wrapper's rewards (its goal and transform) of `images` under `version`, in one request."""
-        result = self.client.reward(images, goal_id=self.goal_id, version=version)
-        return transformed_rewards(result, self.transform)
+        result = self.client.reward(
+            images, goal_id=self.goal_id, version=version, reward_transform=self.transform
+        )
+        return np.asarray(result.rewards, dtype=np.float32)
 
 
-class NegDistanceVecEnv(VecEnvWrapper):
-    """Rewards = -info["dpn_distance"], for a VecEnv whose service rewards were computed elsewhere.
+class DistanceRewardVecEnv(VecEnvWrapper):
+    """Rewards recomputed from info["dpn_distance"] under `transform`, for a VecEnv whose service
+    rewards were computed elsewhere.
 
-    Sim workers reward their frames with the paper's reward and send the distance along in info; a
-    learner that wants `neg-distance` wraps its WorkerVecEnv in this (the workers need not know).
+    Sim workers reward their frames with the model's served reward and send the distance along in
+    info; a learner that wants another transform wraps its WorkerVecEnv in this (the workers need not
+    know). The formula is the service's own (`metric.reward.reward_from_distance`).
     """
+
+    def __init__(self, venv: VecEnv, transform: RewardTransform) -> None:
+        super().__init__(venv)
+        check_transform(transform)
+        self.transform = transform
 
     def reset(self) -> VecEnvObs:
         obs = self.venv.reset()
@@ -255,11 +263,12 @@ class NegDistanceVecEnv(VecEnvWrapper):
             distances = np.array([info[DISTANCE_KEY] for info in infos], dtype=np.float32)
         except KeyError:
             raise ValueError(
-                f"an env's info has no {DISTANCE_KEY!r}: NegDistanceVecEnv needs service-rewarded envs"
+                f"an env's info has no {DISTANCE_KEY!r}: DistanceRewardVecEnv needs service-rewarded envs"
             ) from None
+        rewards = reward_from_distance(torch.from_numpy(distances), self.transform).numpy()
         for info, reward in zip(infos, rewards, strict=True):
-            info.setdefault("service_reward", float(reward))
-        return obs, -distances, dones, infos
+            info["service_reward"] = float(reward)
+        return obs, rewards, dones, infos
 
 
 class EnvRewardVecEnv(VecEnvWrapper):

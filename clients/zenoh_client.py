@@ -21,6 +21,7 @@ import zenoh
 from clients.chunking import BatchLimit, join_embeddings, join_rewards
 from clients.http_client import RetryPolicy, as_image, as_images
 from clients.results import (
+    UNNAMED_TRANSFORM,
     BadRequest,
     ClientError,
     EmbedResult,
@@ -108,7 +109,9 @@ class ZenohRewardClient:
         goal_image: Any = None,
         model: str | None = None,
         version: int | None = None,
+        reward_transform: str | None = None,
     ) -> RewardResult:
+        """As `RewardClient.reward`: `reward_transform` None takes the model's."""
         if (goal_id is None) == (goal_image is None):
             raise BadRequest("give exactly one of goal_id and goal_image")
         batch = as_images(images)
@@ -117,6 +120,8 @@ class ZenohRewardClient:
 
         def call(chunk: np.ndarray, version: int | None) -> RewardResult:
             meta = _meta(model, version)
+            if reward_transform is not None:
+                meta["reward_transform"] = reward_transform
             if goal is not None:
                 payload = encode_frames(chunk, goal)
             else:
@@ -125,7 +130,10 @@ class ZenohRewardClient:
             if len(frames) != 2:
                 raise ServerError(f"reward reply holds {len(frames)} frames, expected 2 (rewards, distances)")
             return RewardResult(
-                np.array(frames[0], np.float32), np.array(frames[1], np.float32), *_served(reply_meta)
+                np.array(frames[0], np.float32),
+                np.array(frames[1], np.float32),
+                *_served(reply_meta),
+                str(reply_meta.get("reward_transform", UNNAMED_TRANSFORM)),
             )
 
         return self.limit.chunked(call, batch, version or self.version, join_rewards)

@@ -45,11 +45,8 @@ class DemoConfig:
     """Env steps between evaluations of the SAC policies."""
     transport: Literal["zenoh", "http"] = "zenoh"
     """How SAC runs get their rewards from the service."""
-    # Not the paper's -exp(distance): DPN's distances on reacher frames are ~8-13, so -exp gives rewards
-    # of -3e3..-6e5 a step and SAC learns nothing (dpn 0.18 m, no better than pixel's 0.17 m; with
-    # -distance dpn reaches 0.005-0.013 m, the oracle 0.02 m: README.md).
-    reward_transform: Literal["paper", "neg-distance"] = "neg-distance"
-    """SAC's reward from the service's reply: 'paper' (-exp(distance)) or 'neg-distance' (-distance)."""
+    reward_transform: Literal["paper", "neg-distance"] | None = None
+    """SAC's reward: each model's served one (default: -distance, docs/service.md), or ask for 'paper' or 'neg-distance'."""
     jobs: int = 0
     """Parallel subprocesses (0: the number of cores)."""
 
@@ -60,8 +57,8 @@ def experiment_args(cfg: DemoConfig) -> list[str]:
         "--preset", "cpu", "--episodes", str(cfg.episodes), "--size", str(cfg.size),
         "--train-steps", str(cfg.train_steps), "--rl-steps", str(cfg.rl_steps),
         "--eval-every", str(cfg.eval_every), "--transport", cfg.transport,
-        "--reward-transform", cfg.reward_transform, "--jobs", str(cfg.jobs), "--out", str(cfg.out),
-    ]  # fmt: skip
+        "--jobs", str(cfg.jobs), "--out", str(cfg.out),
+    ] + (["--reward-transform", cfg.reward_transform] if cfg.reward_transform else [])  # fmt: skip
 
 
 def main(argv: list[str]) -> int:

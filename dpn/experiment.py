@@ -1,7 +1,7 @@
 """`dpn experiment`: the paper's simulated comparison end to end, through our own service.
 
     dpn experiment --env reacher --methods dpn,inverse,vae,pixel --tasks 0,1,2 --seeds 0,1,2 \
-        --preset cpu --rl-steps 20000 --transport zenoh --reward-transform paper --out runs/reacher-cpu
+        --preset cpu --rl-steps 20000 --transport zenoh --out runs/reacher-cpu
 
 Stages, each visible with its progress and ETA, each skipped when its output is already there:
 1. collect the random dataset (`dpn collect`), or reuse <out>/data/<env> if its manifest matches;
@@ -9,8 +9,8 @@ Stages, each visible with its progress and ETA, each skipped when its output is 
    training config and dataset fingerprint match (an interrupted training resumes);
 3. serve every model on loopback (`dpn serve`, free ports) and register each task's goal image;
 4. run SAC per method x task x seed with rewards from the service over Zenoh or HTTP, plus the
-   `oracle` row on the env's own reward, in parallel processes (`--reward-transform`: the learned
-   metrics' SAC reward is the served one, -exp(distance), or -distance from the same reply); a run
+   `oracle` row on the env's own reward, in parallel processes (the learned metrics' SAC reward is
+   each model's served one, or the one `--reward-transform` asks the service for); a run
    with a matching done.json is not run again, so an interrupted experiment resumes where it stopped;
 5. measure every metric along each final policy's rollout (through the service), and write
    results.md, results.json, distance_vs_steps.png and metric_along_trajectory.png.
@@ -136,7 +136,7 @@ class Experiment:
         args = ["--env", cfg.env, "--episodes", str(wanted["episodes"]), "--length", str(wanted["length"])]
         args += ["--size", str(plan.size), "--seed", str(cfg.data_seed), "--workers", str(plan.jobs)]
         job = Job(f"collect {cfg.env}", dpn_command("collect", *args, "--out", str(path), "--overwrite"),
-                  self.out / "data" / "collect.log", float(wanted["episodes"]), lambda: 0.0)  # fmt: skip
+                  self.out / "data" / "collect.log", float(wanted["episodes"]), None)  # fmt: skip
         self._check(self.pool("collect").run([job]))
         self.timed("collect", start, reused=False)
         return path
@@ -217,6 +217,7 @@ class Experiment:
             models[method] = {
                 "name": method, "version": version, "weights_sha256": manifest.weights_sha256,
                 "image_size": manifest.input.image_size, "steps_trained": manifest.steps_trained,
+                "reward_transform": manifest.reward_transform,
                 "dataset_fingerprint": manifest.dataset_fingerprint, "reused": method in reused,
                 "train_seconds": round(trained.seconds, 1) if trained else None,
                 "validation_metrics": manifest.validation_metrics,
@@ -254,7 +255,12 @@ class Experiment:
             reward, connect, transport = (service.url if service else ""), [], "http"
         # The transform is part of a learned run's spec (it changes its rewards, so a run made with
         # another one is not reused); the oracle's spec has none: its reward is the env's either way.
-        transform = {} if run.method == ORACLE else {"reward_transform": cfg.reward_transform}
+        # The model's own transform is in it too: it is the reward when none is asked for.
+        transform = (
+            {}
+            if run.method == ORACLE or model is None
+            else {"reward_transform": cfg.reward_transform, "served_transform": model["reward_transform"]}
+        )
         return transform | {
             "env": cfg.env, "task": run.task, "seed": run.seed, "method": run.method,
             "model": model["name"] if model else None, "version": model["version"] if model else None,
@@ -271,7 +277,7 @@ class Experiment:
         start = self.stage(
             4,
             f"SAC: {len(runs)} runs of {self.cfg.rl_steps} env steps, {self.plan.jobs} at a time; "
-            f"learned-metric reward: {self.cfg.reward_transform}",
+            f"learned-metric reward: {self.cfg.reward_transform or 'as each model serves it'}",
         )
         jobs = []
         for run in runs:
@@ -281,7 +287,9 @@ class Experiment:
             write_json(folder / SPEC, spec)
             progress = lambda f=folder: read_progress(f / PROGRESS)  # noqa: E731
             command = [sys.executable, "-m", "dpn.experiment_run", str(folder)]
-            jobs.append(Job(run.key, command, folder / "run.log", float(self.cfg.rl_steps), progress))
+            # An oracle run makes no service calls: it goes at its own pace, so the ETA groups runs by method.
+            job = Job(run.key, command, folder / "run.log", float(self.cfg.rl_steps), progress, run.method)
+            jobs.append(job)
 
         def final(job: Job) -> str:
             done = json.loads((self.out / "runs" / job.name / DONE).read_text())

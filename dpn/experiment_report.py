@@ -22,9 +22,18 @@ from dpn.experiment_plan import DONE, ORACLE, ExperimentConfig, Plan, Run, write
 TABLE_COLUMN = "final true distance (m)"
 DISTRACTOR_COLUMN = "distractor moved (m)"
 REWARD_WORDS = {
-    "paper": "the served reward -exp(Huber distance), as in the paper",
-    "neg-distance": "-Huber distance from the service's reply (not the paper's -exp)",
+    "paper": "-exp(Huber distance), the paper's reward",
+    "neg-distance": "-Huber distance (not the paper's -exp)",
 }
+
+
+def reward_words(asked: str | None, served: Sequence[str | None]) -> str:
+    """The learned metrics' SAC reward in words: the transform asked for, or each model's served one."""
+    if asked is not None:
+        return f"{REWARD_WORDS[asked]}, asked of the service (`--reward-transform {asked}`)"
+    names = sorted({s for s in served if s is not None})
+    words = "; ".join(f"{REWARD_WORDS.get(n, n)}" for n in names) or "-"
+    return f"each model's reward as served, by its manifest's `reward_transform` ({words})"
 
 
 def eval_curve(path: Path) -> tuple[list[int], list[float]]:
@@ -65,7 +74,7 @@ def run_records(out: Path, runs: Sequence[Run]) -> list[dict[str, Any]]:
             "final_distractor_displacement": done["result"].get("final_distractor_displacement"),
             "steps": done["result"]["steps"], "seconds": done["result"]["seconds"],
             "transport": done["spec"]["transport"], "model_version": done["spec"]["version"],
-            "reward_transform": done["spec"].get("reward_transform"),
+            "reward_transform": done["result"].get("reward_transform"),
             "eval_csv": str((folder / "eval.csv").relative_to(out)),
             "done_json": str((folder / DONE).relative_to(out)),
             "curve": {"env_steps": steps, "true_distance": distances},
@@ -154,8 +163,9 @@ def markdown(
         f"evaluation ({_count(range(cfg.eval_episodes), 'episode')} each) after {cfg.rl_steps} env steps. "
         "Lower is better.",
         "",
-        f"Reward of the learned metrics' SAC runs: {REWARD_WORDS[cfg.reward_transform]} "
-        f"(`--reward-transform {cfg.reward_transform}`); `oracle`: the env's reward, -true distance.",
+        f"Reward of the learned metrics' SAC runs: "
+        f"{reward_words(cfg.reward_transform, [r.get('reward_transform') for r in records])}; "
+        "`oracle`: the env's reward, -true distance.",
         "",
     ]
     # A distractor column only where the env reports one (pusher): moving it is what a metric that

@@ -94,7 +94,7 @@ def run(folder: Path) -> dict[str, Any]:
         learning_starts=spec["learning_starts"],
         train_freq=spec["train_freq"],
         gradient_steps=spec["gradient_steps"],
-        reward_transform=spec.get("reward_transform", "paper"),
+        reward_transform=spec.get("reward_transform"),
         eval_every=spec["eval_every"],
         eval_episodes=spec["eval_episodes"],
         zenoh_connect=list(spec["zenoh_connect"]),

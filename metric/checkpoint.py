@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from metric.encoder import EncoderConfig, build_encoder
-from metric.reward import HUBER_DELTA, Reduction
+from metric.reward import EXPORT_TRANSFORM, HUBER_DELTA, Reduction, RewardTransform
 
 FORMAT_VERSION = 1
 WEIGHTS = "encoder.safetensors"
@@ -61,6 +61,9 @@ class Manifest(BaseModel):
     latent_dim: int = Field(ge=1)
     huber_delta: float = Field(default=HUBER_DELTA, gt=0)
     reward_reduction: Reduction = "sum"
+    # "paper" when absent: manifests written before the field existed were served -exp(d), and a
+    # pinned version must keep its numbers. save_version writes EXPORT_TRANSFORM (metric/reward.py).
+    reward_transform: RewardTransform = "paper"
     created_at: str
     dataset_fingerprint: str | None = None
     steps_trained: int = 0
@@ -128,8 +131,10 @@ def save_version(
     """Write `encoder` as the next version of `name`; returns its manifest.
 
     `fields` fill the remaining manifest entries (dataset_fingerprint, steps_trained,
-    validation_metrics, training_config, huber_delta, reward_reduction).
+    validation_metrics, training_config, huber_delta, reward_reduction, reward_transform: the
+    served reward, EXPORT_TRANSFORM unless given).
     """
+    fields.setdefault("reward_transform", EXPORT_TRANSFORM)
     if not name or "/" in name or name.startswith("."):
         raise ValueError(f"invalid model name {name!r}")
     folder = Path(repo) / name
@@ -192,22 +197,29 @@ def _record_saved(folder: Path, version: int) -> None:
         os.close(fd)  # closing releases the lock
 
 
+def shown(path: Path) -> str:
+    """`path` as <name>/<version>/<file>: refusal reasons reach clients (409s, /v1/models), and the
+    server's own folders are none of their business."""
+    return "/".join(Path(path).parts[-3:])
+
+
 def read_manifest(path: Path) -> Manifest:
     manifest_path = Path(path) / MANIFEST
+    where_file = shown(manifest_path)
     try:
         raw = json.loads(manifest_path.read_text())
     except FileNotFoundError as exc:
-        raise CheckpointError(f"{manifest_path}: missing") from exc
+        raise CheckpointError(f"{where_file}: missing") from exc
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{manifest_path}: not valid JSON ({exc})") from exc
+        raise CheckpointError(f"{where_file}: not valid JSON ({exc})") from exc
     try:
         manifest = Manifest.model_validate(raw)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        raise CheckpointError(f"{manifest_path}: field {where!r}: {first['msg']}") from exc
+        raise CheckpointError(f"{where_file}: field {where!r}: {first['msg']}") from exc
     if manifest.format_version != FORMAT_VERSION:
-        raise CheckpointError(f"{manifest_path}: format_version {manifest.format_version} is not supported")
+        raise CheckpointError(f"{where_file}: format_version {manifest.format_version} is not supported")
     return manifest
 
 
@@ -215,32 +227,37 @@ def load_version(path: Path, device: str | torch.device = "cpu") -> LoadedModel:
     """Rebuild and verify one version folder; raises CheckpointError for anything unservable."""
     path = Path(path)
     manifest = read_manifest(path)
+    if path.name.isdigit() and int(path.name) != manifest.version:
+        # Served under its folder's number, it would answer pinned requests for another version.
+        raise CheckpointError(
+            f"{shown(path / MANIFEST)}: says version {manifest.version} but its folder is version {path.name}"
+        )
     weights = path / WEIGHTS
     if not weights.is_file():
-        raise CheckpointError(f"{weights}: missing")
+        raise CheckpointError(f"{shown(weights)}: missing")
     if sha256_file(weights) != manifest.weights_sha256:
-        raise CheckpointError(f"{weights}: sha256 does not match the manifest (truncated or altered)")
+        raise CheckpointError(f"{shown(weights)}: sha256 does not match the manifest (truncated or altered)")
     try:
         config = manifest.encoder_config()
     except (ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path / MANIFEST}: unknown architecture ({exc})") from exc
+        raise CheckpointError(f"{shown(path / MANIFEST)}: unknown architecture ({exc})") from exc
     if config.latent_dim != manifest.latent_dim:
         raise CheckpointError(
-            f"{path / MANIFEST}: latent_dim {manifest.latent_dim} disagrees with the architecture's "
+            f"{shown(path / MANIFEST)}: latent_dim {manifest.latent_dim} disagrees with the architecture's "
             f"{config.latent_dim}"
         )
     if config.image_size != manifest.input.image_size:
-        raise CheckpointError(f"{path / MANIFEST}: input.image_size disagrees with the architecture")
+        raise CheckpointError(f"{shown(path / MANIFEST)}: input.image_size disagrees with the architecture")
     try:
         # safetensors parses a fixed header and raw tensors: a pickle (or any other format) fails here.
         state = load_file(str(weights), device="cpu")
     except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{weights}: not a safetensors file ({exc})") from exc
+        raise CheckpointError(f"{shown(weights)}: not a safetensors file ({exc})") from exc
     encoder = build_encoder(config)
     try:
         encoder.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        raise CheckpointError(f"{weights}: weights do not fit the architecture ({exc})") from exc
+        raise CheckpointError(f"{shown(weights)}: weights do not fit the architecture ({exc})") from exc
     encoder.eval().to(device)
     for p in encoder.parameters():
         p.requires_grad_(False)

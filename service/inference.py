@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from metric.reward import distance, reward_from_distance
+from metric.reward import REWARD_TRANSFORMS, RewardTransform, distance, reward_from_distance
 from metric.wire import WireError, check_image_batch
 from service.batcher import Batcher
 from service.errors import ServiceError
@@ -36,6 +36,7 @@ class RewardJob:
     count: int  # observation rows; a goal image, if embedded in the same pass, is row `count`
     goal_embedding: np.ndarray | None
     goal: Goal | None  # a registered goal whose embedding this pass computes (cached afterwards)
+    transform: RewardTransform  # the request's, else the manifest's (metric/reward.py)
 
     def finish(self, embeddings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rewards [N], distances [N]) float32, with the manifest's Huber delta and reduction."""
@@ -51,7 +52,7 @@ class RewardJob:
             manifest.huber_delta,
             manifest.reward_reduction,
         )
-        return reward_from_distance(dist).numpy(), dist.numpy()
+        return reward_from_distance(dist, self.transform).numpy(), dist.numpy()
 
 
 class Inference:
@@ -102,9 +103,12 @@ class Inference:
         goal_id: str | None = None,
         goal_image: np.ndarray | None = None,
         inline: bool = False,
+        transform: str | None = None,
     ) -> RewardJob:
+        """`transform`: the request's reward transform; None serves the manifest's."""
         if (goal_id is None) == (goal_image is None):
             raise ServiceError(400, "give exactly one of goal_id and goal_image")
+        chosen = reward_transform(transform, served)
         self.check_images(images, served)
         goal: Goal | None = None
         if goal_id is not None:
@@ -115,7 +119,7 @@ class Inference:
             cached = served.goal_embedding(goal)
             if cached is not None:
                 return RewardJob(
-                    served, self.batcher.submit(served, images, inline), len(images), cached, None
+                    served, self.batcher.submit(served, images, inline), len(images), cached, None, chosen
                 )
         assert goal_image is not None
         what = f"goal {goal_id!r}" if goal_id is not None else "goal_image"
@@ -125,4 +129,16 @@ class Inference:
             raise ServiceError(400, f"{what} must be one image, got {len(goal_batch)}")
         # The goal rides in the same forward pass as the observations.
         rows = np.concatenate([images, goal_batch])
-        return RewardJob(served, self.batcher.submit(served, rows, inline), len(images), None, goal)
+        return RewardJob(served, self.batcher.submit(served, rows, inline), len(images), None, goal, chosen)
+
+
+def reward_transform(requested: object, served: ServedVersion) -> RewardTransform:
+    """The transform a reward request is answered with: the one it names, else its model's."""
+    if requested is None:
+        return served.manifest.reward_transform
+    if requested not in REWARD_TRANSFORMS:
+        shown = repr(requested)[:100] if isinstance(requested, str) else type(requested).__name__
+        raise ServiceError(
+            422, f"reward_transform must be one of {', '.join(REWARD_TRANSFORMS)}, got {shown}"
+        )
+    return requested

@@ -91,6 +91,8 @@ def _corrupt(path: Path, how: str) -> None:
         del manifest["weights_sha256"]
     elif how == "missing_weights":
         weights.unlink()
+    elif how == "other_version":
+        manifest["version"] = 2  # in folder 1: it would answer pinned requests for version 1
     manifest_path.write_text(json.dumps(manifest))
 
 
@@ -105,12 +107,32 @@ def _corrupt(path: Path, how: str) -> None:
         ("bad_manifest", "not valid JSON"),
         ("missing_field", "weights_sha256"),
         ("missing_weights", "missing"),
+        ("other_version", "says version 2 but its folder is version 1"),
     ],
 )
 def test_bad_checkpoints_are_refused(repo: Path, how: str, message: str) -> None:
     path = version_path(repo, "reach", 1)
     _corrupt(path, how)
-    with pytest.raises(CheckpointError, match=message):
+    with pytest.raises(CheckpointError, match=message) as refused:
+        load_version(path)
+    # Refusal reasons reach clients (409s, /v1/models): the file by its place in the repository only.
+    assert str(repo) not in str(refused.value) and str(refused.value).startswith("reach/1/")
+
+
+def test_the_served_reward_transform_is_in_the_manifest(tmp_path: Path) -> None:
+    new = save_version(tmp_path, "m", build_encoder(CONFIG), CONFIG, method="dpn")
+    paper = save_version(tmp_path, "m", build_encoder(CONFIG), CONFIG, method="dpn", reward_transform="paper")
+    assert (new.reward_transform, paper.reward_transform) == ("neg-distance", "paper")
+    # A manifest from before the field was served -exp(d): read without it, it keeps "paper".
+    path = version_path(tmp_path, "m", new.version)
+    raw = json.loads((path / MANIFEST).read_text())
+    assert raw["reward_transform"] == "neg-distance"
+    del raw["reward_transform"]
+    (path / MANIFEST).write_text(json.dumps(raw))
+    assert load_version(path).manifest.reward_transform == "paper"
+    raw["reward_transform"] = "exp"
+    (path / MANIFEST).write_text(json.dumps(raw))
+    with pytest.raises(CheckpointError, match="field 'reward_transform'"):
         load_version(path)
 
 

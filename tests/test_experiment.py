@@ -1,9 +1,10 @@
 """`dpn experiment` end to end at tiny scale: every stage, both transports, resume, numbers traced to runs.
 
 Two invocations share one output folder. The first trains dpn and runs SAC over Zenoh on the paper's
-reward (dpn and the oracle); the second adds pixel over HTTP with `--reward-transform neg-distance`:
-the dataset and the dpn model are reused, the oracle run is skipped (the transform does not touch
-its reward) and the dpn run is run again (it does). Everything is real: `dpn collect`, `dpn train`,
+reward, asked of the service with `--reward-transform paper` (dpn and the oracle); the second adds
+pixel over HTTP on each model's served reward (-distance): the dataset and the dpn model are
+reused, the oracle run is skipped (the transform does not touch its reward) and the dpn run is run
+again (it does). Everything is real: `dpn collect`, `dpn train`,
 `dpn serve` and SAC subprocesses.
 """
 
@@ -59,14 +60,13 @@ class Outcome:
 @pytest.fixture(scope="module")
 def outcome(tmp_path_factory: pytest.TempPathFactory) -> Outcome:
     out = tmp_path_factory.mktemp("experiment") / "exp"
-    first = main([*TINY, "--methods", "dpn", "--transport", "zenoh", "--out", str(out)])
+    first = main([
+        *TINY, "--methods", "dpn", "--transport", "zenoh", "--reward-transform", "paper", "--out", str(out),
+    ])  # fmt: skip
     marks = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("done.json")}
     dpn_run = out / "runs" / "dpn" / "task0" / "seed0"
     first_dpn = {"done": json.loads((dpn_run / "done.json").read_text()), "returns": returns(dpn_run)}
-    second = main([
-        *TINY, "--methods", "dpn,pixel", "--transport", "http", "--reward-transform", "neg-distance",
-        "--out", str(out),
-    ])  # fmt: skip
+    second = main([*TINY, "--methods", "dpn,pixel", "--transport", "http", "--out", str(out)])
     return Outcome(out, [first, second], marks, first_dpn)
 
 
@@ -83,8 +83,9 @@ def test_every_stage_wrote_its_outputs(outcome: Outcome) -> None:
     assert [row[0] for row in first_table(table)] == ["dpn", "pixel", "oracle"]
     assert set(outcome.results["methods"]) == {"dpn", "pixel", "oracle"}
     assert outcome.results["sac"]["train_freq"] == 1 and outcome.results["sac"]["gradient_steps"] == 1
-    assert outcome.results["reward_transform"] == outcome.results["sac"]["reward_transform"] == "neg-distance"
-    assert "(`--reward-transform neg-distance`)" in table
+    # No transform asked: each model's served one, which its manifest names (-distance by default).
+    assert outcome.results["reward_transform"] is outcome.results["sac"]["reward_transform"] is None
+    assert "each model's reward as served, by its manifest's `reward_transform` (-Huber distance" in table
 
 
 def test_resume_reuses_data_and_models_and_skips_finished_runs(outcome: Outcome) -> None:
@@ -93,7 +94,8 @@ def test_resume_reuses_data_and_models_and_skips_finished_runs(outcome: Outcome)
     assert len(outcome.marks_after_first) == 2  # dpn and oracle
     for marker, mtime in outcome.marks_after_first.items():
         rerun = marker.stat().st_mtime_ns != mtime
-        # The new reward transform changes dpn's rewards (run again), not the oracle's (skipped).
+        # The served transform instead of the one asked for changes dpn's rewards (run again), not
+        # the oracle's (skipped).
         assert rerun == (marker.parts[-4] == "dpn"), f"{marker}: run again {rerun}"
     second = json.loads((out / "timings.json").read_text())[-1]["stages"]
     assert second["collect"]["reused"] is True
@@ -110,6 +112,7 @@ def test_rewards_came_over_each_transport_with_each_transform(outcome: Outcome) 
     first = outcome.first_dpn
     assert first["done"]["spec"]["transport"] == "zenoh"
     assert first["done"]["spec"]["reward_transform"] == first["done"]["result"]["reward_transform"] == "paper"
+    assert first["done"]["spec"]["served_transform"] == "neg-distance"  # asked for paper all the same
     # The paper's reward, -exp(distance), is at most -1 at every step.
     assert len(first["returns"]) == 150 // EPISODE_STEPS
     assert all(r <= -EPISODE_STEPS for r in first["returns"])
@@ -172,11 +175,11 @@ def test_demo_is_a_small_cpu_experiment_of_dpn_against_pixel() -> None:
     from dpn.demo import DemoConfig, experiment_args
     from dpn.experiment_plan import ExperimentConfig, make_plan
 
-    assert ExperimentConfig().reward_transform == "paper"  # `dpn experiment`: the paper's reward
+    assert ExperimentConfig().reward_transform is None  # `dpn experiment`: each model's served reward
     cfg = tyro.cli(ExperimentConfig, args=experiment_args(DemoConfig()))
     plan = make_plan(cfg)
     assert cfg.preset == "cpu" and cfg.env == "reacher" and cfg.oracle
-    assert cfg.reward_transform == "neg-distance"  # the demo: -distance (DPN's scale; see dpn/demo.py)
+    assert cfg.reward_transform is None  # the demo too: -distance, as its models serve it
     assert {"dpn", "pixel"} <= set(plan.methods) and plan.rows[-1] == "oracle"
     assert len(plan.tasks) * len(plan.seeds) * len(plan.rows) <= 6  # sized for 2 cores in < 20 min
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from metric.encoder import EncoderConfig, build_encoder, check_images
-from metric.reward import MAX_EXPONENT, distance, huber, reward
+from metric.reward import MAX_EXPONENT, distance, huber, reward, reward_from_distance
 
 
 def test_huber_matches_the_paper() -> None:
@@ -23,6 +23,16 @@ def test_reward_is_minus_exp_of_summed_huber() -> None:
     assert d[0] == 0 and torch.isclose(d[1], huber(obs[1]).sum())
     assert torch.allclose(reward(obs, goal), -torch.exp(d))
     assert reward(obs[:1], goal).item() == -1.0  # at the goal the reward is its maximum, -1
+
+
+def test_neg_distance_is_minus_the_same_summed_huber() -> None:
+    goal = torch.zeros(3)
+    obs = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.2, 2.0], [30.0, -40.0, 90.0]])
+    d = distance(obs, goal)
+    assert torch.equal(reward(obs, goal, transform="neg-distance"), -d)  # no cap: it cannot overflow
+    assert torch.equal(reward_from_distance(d, "paper"), reward(obs, goal))
+    with pytest.raises(ValueError, match="one of neg-distance, paper"):
+        reward_from_distance(d, "exp")  # type: ignore[arg-type]
 
 
 def test_reward_never_overflows() -> None:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from metric.encoder import EncoderConfig
+from metric.reward import EXPORT_TRANSFORM, RewardTransform
 
 PlanInit = Literal["posterior", "prior", "zero"]
 
@@ -105,6 +106,8 @@ class TrainConfig:
     """Start `plan_points` at the first validation from `plan_points_from` on with action MSE / floor <= this in every dim (0: no gate)."""
     point_motion_power: float = 0.0
     """Export each feature point weighted by (its mean motion per step over training episodes / the largest)^this (0: unweighted; the paper)."""
+    reward_transform: RewardTransform = EXPORT_TRANSFORM
+    """The reward the exported version serves by default: neg-distance (-d) or paper (-exp(d)); docs/service.md."""
     point_noise: float = 0.0
     """Std of Gaussian noise added to every feature-point coordinate of both frames in training, not validation (0: off; the paper)."""
 

@@ -180,7 +180,7 @@ def export(
         config.repo, name, encoder, encoder_config, config.method,
         dataset_fingerprint=dataset.fingerprint, steps_trained=step, validation_metrics=finite,
         training_config={**config_dict(config), "world_size": world_size}, huber_delta=config.huber_delta,
-        reward_reduction=method.reward_reduction,
+        reward_reduction=method.reward_reduction, reward_transform=config.reward_transform,
     )  # fmt: skip
 
 

@@ -19,14 +19,15 @@ from service_helpers import MODEL, direct_embeddings, free_port, images, make_re
 
 from clients.http_client import RetryPolicy, RewardClient
 from clients.results import BadRequest, Conflict, NotFound, Unauthorized, Unavailable
-from metric.reward import HUBER_DELTA, distance, reward_from_distance
+from metric.reward import EXPORT_TRANSFORM, HUBER_DELTA, distance, reward_from_distance
 
 
 def reference(repo: Any, version: int, batch: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     emb = torch.from_numpy(direct_embeddings(repo, version, batch))
     goal_emb = torch.from_numpy(direct_embeddings(repo, version, goal[None]))[0]
     dist = distance(emb, goal_emb, HUBER_DELTA, "sum")
-    return reward_from_distance(dist).numpy(), dist.numpy()
+    # The test models are exported with the default transform.
+    return reward_from_distance(dist, EXPORT_TRANSFORM).numpy(), dist.numpy()
 
 
 def clients(service: Service, zclient: Any) -> dict[str, Any]:
@@ -51,6 +52,10 @@ def test_embed_and_reward_match_a_local_computation(service: Service, zclient: A
     by_image = client.reward(batch, goal_image=goal)
     np.testing.assert_allclose(by_image.rewards, want_rewards, rtol=1e-4)
     np.testing.assert_allclose(by_image.distances, want_dist, rtol=1e-4, atol=1e-6)
+    # The paper's reward, asked for over the same transport, from the same distances.
+    paper = client.reward(batch, goal_image=goal, reward_transform="paper")
+    assert (by_image.transform, paper.transform) == ("neg-distance", "paper")
+    np.testing.assert_allclose(paper.rewards, -np.exp(want_dist), rtol=1e-4)
 
     client.put_goal(f"goal-{transport}", goal)
     by_id = client.reward(batch, goal_id=f"goal-{transport}")

@@ -18,7 +18,7 @@ from clients.envs import make_vec_env, register_goal
 from clients.http_client import RewardClient
 from clients.sim_worker import Config, SimWorker, serve_zenoh
 from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
-from clients.wrappers import NegDistanceVecEnv, ServiceRewardVecEnv
+from clients.wrappers import DistanceRewardVecEnv, ServiceRewardVecEnv
 from metric.zenoh_config import zenoh_config
 
 SEED, STEPS, TASK = 7, 53, 3  # past the 50-step time limit: one autoreset per env
@@ -152,11 +152,13 @@ def test_subprocess_workers_match_local_envs(service: Service, local: dict[str, 
     venv = WorkerVecEnv(local_workers(config, 1))
     try:
         assert_same(rollout(venv), local)
-        # `dpn rl --reward-transform neg-distance` with workers: the learner turns their replies' distances
-        # into rewards (the workers keep sending the paper's reward).
-        negated = rollout(NegDistanceVecEnv(venv))
-        np.testing.assert_allclose(negated["rewards"], -local["dpn_distance"], rtol=1e-6)
-        assert not np.allclose(negated["rewards"], local["rewards"], rtol=1e-3)
+        # The workers send the model's served reward (-distance for these models).
+        np.testing.assert_array_equal(local["rewards"], -local["dpn_distance"])
+        # `dpn rl --reward-transform paper` with workers: the learner recomputes the rewards from their
+        # replies' distances (the workers keep sending the served reward).
+        paper = rollout(DistanceRewardVecEnv(venv, "paper"))
+        np.testing.assert_allclose(paper["rewards"], -np.exp(local["dpn_distance"]), rtol=1e-6)
+        assert not np.allclose(paper["rewards"], local["rewards"], rtol=1e-3)
     finally:
         venv.close()
     assert all(not link.process.is_alive() for link in venv.links)  # type: ignore[attr-defined]

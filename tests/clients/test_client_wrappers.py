@@ -19,7 +19,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from clients.envs import make_vec_env, register_goal
 from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
-from clients.wrappers import RewardTransform, ServiceReward, ServiceRewardVecEnv
+from clients.wrappers import ServiceReward, ServiceRewardVecEnv
+from metric.reward import RewardTransform
 
 TASK = 5
 
@@ -78,17 +79,20 @@ def test_gymnasium_wrapper_rewards_its_frame(service: Service) -> None:
     assert info["service_reward"] == reward
     env.close()
 
-    negated = ServiceReward(
-        gym.make("dpn/Reacher-v0", task=TASK, image_size=32), client, goal_id, transform="neg-distance"
+    # The models here are exported with the default transform: the wrapper's reward is -distance as
+    # served; transform="paper" asks the service for -exp(distance) instead.
+    paper = ServiceReward(
+        gym.make("dpn/Reacher-v0", task=TASK, image_size=32), client, goal_id, transform="paper"
     )
-    negated.reset(seed=3)
-    _, reward, _, _, info = negated.step(np.array([0.5, -0.5], np.float32))
-    served = client.reward(np.asarray(negated.render())[None], goal_id=goal_id)
-    assert reward == pytest.approx(-served.distances[0], rel=1e-5) == -info["dpn_distance"]
-    assert info["service_reward"] == pytest.approx(served.rewards[0], rel=1e-5) != reward
-    negated.close()
-    with pytest.raises(ValueError, match="reward transform must be one of paper, neg-distance"):
-        ServiceReward(negated.env, client, goal_id, transform="exp")  # type: ignore[arg-type]
+    paper.reset(seed=3)
+    _, reward, _, _, info = paper.step(np.array([0.5, -0.5], np.float32))
+    served = client.reward(np.asarray(paper.render())[None], goal_id=goal_id)
+    assert served.transform == "neg-distance" and served.rewards[0] == -served.distances[0]
+    assert reward == pytest.approx(-np.exp(served.distances[0]), rel=1e-5)
+    assert info["service_reward"] == reward and info["dpn_distance"] == pytest.approx(served.distances[0])
+    paper.close()
+    with pytest.raises(ValueError, match="reward transform must be one of neg-distance, paper or None"):
+        ServiceReward(paper.env, client, goal_id, transform="exp")  # type: ignore[arg-type]
 
 
 class ActivateAt(BaseCallback):
@@ -104,9 +108,9 @@ class ActivateAt(BaseCallback):
         return True
 
 
-@pytest.mark.parametrize("transform", ["paper", "neg-distance"])
+@pytest.mark.parametrize("transform", [None, "paper"])
 def test_pinned_by_default_and_follow_active_relabels_the_replay_buffer(
-    service: Service, transform: RewardTransform
+    service: Service, transform: RewardTransform | None
 ) -> None:
     admin = RewardClient(service.url, model=MODEL, token=TOKEN)
     goal_id = register_goal(admin, "reacher", TASK, 32)
@@ -129,19 +133,19 @@ def test_pinned_by_default_and_follow_active_relabels_the_replay_buffer(
         assert log[:10] == [2] * 10 and log[10:] == [1] * 10
         assert [(r.old_version, r.new_version, r.transitions) for r in relabeler.relabels] == [(2, 1, 20)]
         # Every stored reward is version 1's reward of the stored frame: the buffer holds one metric,
-        # and relabelling applied the wrapper's transform (paper: the served reward; else -distance).
+        # and relabelling applied the wrapper's transform (None: as served, -distance; paper: -exp).
         buffer, frames = sac.replay_buffer, relabeler.frames
         assert buffer is not None and frames is not None and buffer.pos == 20
         flat = frames[:20].reshape(-1, 32, 32, 3)
         v1, v2 = (
             [admin.reward(flat[i : i + 16], goal_id=goal_id, version=v) for i in (0, 16, 32)] for v in (1, 2)
         )
-        paper1, distances1 = (np.concatenate([getattr(r, f) for r in v1]) for f in ("rewards", "distances"))
-        paper2 = np.concatenate([r.rewards for r in v2])
+        distances1, distances2 = (np.concatenate([r.distances for r in v]) for v in (v1, v2))
+        paper1 = -np.exp(distances1)
         want, other = (paper1, -distances1) if transform == "paper" else (-distances1, paper1)
         np.testing.assert_allclose(buffer.rewards[:20], want.reshape(20, 2), rtol=1e-5)
         assert not np.allclose(buffer.rewards[:20], other.reshape(20, 2), rtol=1e-3)
-        assert not np.allclose(paper1, paper2, rtol=1e-3)
+        assert not np.allclose(distances1, distances2, rtol=1e-3)
     finally:
         admin.activate(2)
         pinned.close()
