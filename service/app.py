@@ -13,11 +13,13 @@ import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
 
 from metric.malloc import keep_freed_memory
 from metric.wire import WireError
 from service.api import embed, goals, health, models, reward
 from service.api.deps import Service, error_message
+from service.api.openapi import http_error, settings_aware_openapi
 from service.batcher import Batcher
 from service.errors import ServiceError
 from service.goals import GoalStore
@@ -89,6 +91,8 @@ def create_app(settings: Settings) -> FastAPI:
     for module in (embed, reward, goals, models):
         app.include_router(module.router, prefix="/v1")
     app.include_router(health.router)
+    app.openapi = settings_aware_openapi(app, settings)  # type: ignore[method-assign]
+    app.add_exception_handler(HTTPException, http_error)
 
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, exc: ServiceError) -> JSONResponse:

@@ -24,7 +24,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-GOAL_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
+from service.echo import echo
+
+# Also the OpenAPI `pattern` of every goal id (service/api): written for ECMA and Python alike.
+GOAL_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$"
+GOAL_ID_MAX = 128
+GOAL_ID = re.compile(GOAL_ID_PATTERN)
 GOAL_ID_RULE = "1-128 characters of A-Z a-z 0-9 . _ : -, starting with a letter or digit"
 
 SCHEMA = """
@@ -62,8 +67,9 @@ class Goal(NamedTuple):
 
 
 def check_goal_id(goal_id: str) -> None:
-    if not GOAL_ID.match(goal_id):
-        raise ValueError(f"goal_id {goal_id!r} is invalid: use {GOAL_ID_RULE}")
+    # fullmatch: Python's `$` also matches before a final newline, which would let "g\n" through.
+    if not GOAL_ID.fullmatch(goal_id):
+        raise ValueError(f"goal_id {echo(goal_id)} is invalid: use {GOAL_ID_RULE}")
 
 
 class GoalStore:

@@ -15,6 +15,7 @@ import torch
 from metric.reward import REWARD_TRANSFORMS, RewardTransform, distance, reward_from_distance
 from metric.wire import WireError, check_image_batch
 from service.batcher import Batcher
+from service.echo import echo
 from service.errors import ServiceError
 from service.goals import Goal, GoalStore
 from service.registry import Registry, ServedVersion
@@ -114,7 +115,9 @@ class Inference:
         if goal_id is not None:
             goal = self.goals.get(goal_id)
             if goal is None:
-                raise ServiceError(404, f"unknown goal_id {goal_id!r}; PUT /v1/goals/{goal_id} registers it")
+                raise ServiceError(
+                    404, f"unknown goal_id {echo(goal_id)}; PUT /v1/goals/<goal_id> registers it"
+                )
             goal_image = goal.image
             cached = served.goal_embedding(goal)
             if cached is not None:
@@ -137,7 +140,7 @@ def reward_transform(requested: object, served: ServedVersion) -> RewardTransfor
     if requested is None:
         return served.manifest.reward_transform
     if requested not in REWARD_TRANSFORMS:
-        shown = repr(requested)[:100] if isinstance(requested, str) else type(requested).__name__
+        shown = echo(requested) if isinstance(requested, str) else type(requested).__name__
         raise ServiceError(
             422, f"reward_transform must be one of {', '.join(REWARD_TRANSFORMS)}, got {shown}"
         )

@@ -31,6 +31,7 @@ from metric.checkpoint import (
     read_manifest,
     version_path,
 )
+from service.echo import echo
 from service.errors import ServiceError
 from service.goals import GoalStore
 from service.metrics import Metrics
@@ -126,7 +127,7 @@ class Registry:
             raise ServiceError(503, "no model is served yet: the repository has no model")
         state = self._states.get(name)
         if state is None or name not in self.names():
-            raise ServiceError(404, f"unknown model {name!r}; served: {self.names()}")
+            raise ServiceError(404, f"unknown model {echo(name)}; served: {self.names()}")
         if version is None:
             active = state.active
             if active is None:
@@ -149,7 +150,7 @@ class Registry:
                     409, f"version {version} of {name!r} was refused: {state.refused[version]}"
                 )
             if version not in list_versions(self.settings.repo, name):
-                raise ServiceError(404, f"model {name!r} has no version {version}")
+                raise ServiceError(404, f"model {name!r} has no version {echo(version)}")
             victim = self._room_for_pin(state, version)
             # Not marked seen: a new version pinned before the poller saw it is still activated by it.
             served = self._load(state, version)
@@ -198,7 +199,7 @@ class Registry:
     def describe(self, name: str) -> dict[str, Any]:
         state = self._states.get(name)
         if state is None or name not in self.names():
-            raise ServiceError(404, f"unknown model {name!r}; served: {self.names()}")
+            raise ServiceError(404, f"unknown model {echo(name)}; served: {self.names()}")
         present = list_versions(self.settings.repo, name)
         versions = []
         for v in sorted(set(present) | set(state.loaded) | set(state.refused)):
@@ -281,12 +282,12 @@ class Registry:
     def activate(self, name: str, version: int) -> ServedVersion:
         """Make `version` active (loading and verifying it first if needed); also the rollback path."""
         if name not in self.names():
-            raise ServiceError(404, f"unknown model {name!r}; served: {self.names()}")
+            raise ServiceError(404, f"unknown model {echo(name)}; served: {self.names()}")
         with self._lock:
             state = self._states.setdefault(name, ModelState(name))
             # Loaded is not enough: a version removed from the repository is not to come back.
             if version not in list_versions(self.settings.repo, name):
-                raise ServiceError(404, f"model {name!r} has no version {version} in {self.settings.repo}")
+                raise ServiceError(404, f"model {name!r} has no version {echo(version)}")
             served = self._still_on_disk(state, version)
             if served is None:
                 state.seen.add(version)
@@ -317,7 +318,10 @@ class Registry:
             self._refuse(state, version, str(exc), files)
             return None
         except Exception as exc:  # an unservable version must never take the service down
-            self._refuse(state, version, f"{path}: {type(exc).__name__}: {exc}", files)
+            # Named as <name>/<version>, like CheckpointError's reasons: the reason reaches clients,
+            # and the server's folders (in an OSError's message, say) are none of their business.
+            reason = f"{state.name}/{version}: {type(exc).__name__}: {exc}"
+            self._refuse(state, version, reason.replace(str(self.settings.repo.resolve()), "<repo>"), files)
             return None
         state.refused.pop(version, None)
         state.refused_files.pop(version, None)

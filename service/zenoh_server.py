@@ -55,13 +55,25 @@ def _result(future: Future[Any]) -> Any:
         raise ServiceError(503, f"the forward pass took over {REPLY_TIMEOUT_S:g} s; retry") from exc
 
 
+# A field of the wrong type is a 422, as the same field in an HTTP JSON body is (docs/wire.md).
 def _pin(meta: dict[str, Any]) -> tuple[str | None, int | None]:
     model, version = meta.get("model"), meta.get("version")
     if model is not None and not isinstance(model, str):
-        raise ServiceError(400, "attachment field 'model' must be a string")
+        raise ServiceError(422, "attachment field 'model' must be a string")
+    # As in an HTTP body (service/api/schemas.py json_number): 2 and 2.0 are version 2, "2" and true
+    # are not versions. Beyond 2**63 a float's digits are rounding, and pydantic refuses it too.
+    if isinstance(version, float) and version.is_integer() and abs(version) < 2**63:
+        version = int(version)
     if version is not None and (isinstance(version, bool) or not isinstance(version, int) or version < 1):
-        raise ServiceError(400, "attachment field 'version' must be an integer >= 1")
+        raise ServiceError(422, "attachment field 'version' must be an integer >= 1")
     return model, version
+
+
+def _string(meta: dict[str, Any], key: str) -> str | None:
+    value = meta.get(key)
+    if value is not None and not isinstance(value, str):
+        raise ServiceError(422, f"attachment field {key!r} must be a string")
+    return value
 
 
 class ZenohServer:
@@ -231,23 +243,30 @@ class ZenohServer:
                 400, f"reward takes one or two frames (images, then a goal image), got {len(frames)}"
             )
         model, version = _pin(meta)
-        goal_id = meta.get("goal_id")
-        if goal_id is not None and not isinstance(goal_id, str):
-            raise ServiceError(400, "attachment field 'goal_id' must be a string")
+        goal_id = _string(meta, "goal_id")
+        if goal_id is not None:
+            goal_ops.goal_id_or_400(goal_id)  # the rule first: only a valid id is looked up (or quoted)
+        # Type-checked by start_reward, with the 422 HTTP gives for a wrong reward_transform.
+        transform = meta.get("reward_transform")
         goal_image = frames[1] if len(frames) == 2 else None
         served = self.registry.resolve(model, version)
         job = self.inference.start_reward(
-            frames[0], served, goal_id=goal_id, goal_image=goal_image, inline=self._inline()
+            frames[0],
+            served,
+            goal_id=goal_id,
+            goal_image=goal_image,
+            inline=self._inline(),
+            transform=transform,
         )
         rewards, distances = job.finish(_result(job.future))
         return (
             encode_frames(rewards, distances),
             FRAME_MEDIA_TYPE,
-            {"model": served.name, "version": served.version},
+            {"model": served.name, "version": served.version, "reward_transform": job.transform},
         )
 
     def _models(self, query: zenoh.Query) -> tuple[bytes, str, dict[str, Any] | None]:
-        name = query.parameters.get("name")
+        name = query.parameters.get("name")  # describe() quotes an unknown one cut short
         if name:
             body: dict[str, Any] = self.registry.describe(name)
         else:
@@ -262,9 +281,9 @@ class ZenohServer:
     # ------------------------------------------------------------ goals (same rules as /v1/goals)
 
     def _goal_id(self, meta: dict[str, Any], write: bool) -> str:
-        goal_id = meta.get("goal_id")
-        if not isinstance(goal_id, str):
-            raise ServiceError(400, "attachment field 'goal_id' (a string) is required")
+        goal_id = _string(meta, "goal_id")
+        if goal_id is None:
+            raise ServiceError(422, "attachment field 'goal_id' (a string) is required")
         if write and self.settings.admin_goal_writes:
             token = meta.get("token")
             check_token(

@@ -8,7 +8,8 @@ from typing import Any
 from fastapi import APIRouter, Query, Request, Response
 
 from service.api.deps import (
-    ERRORS,
+    BODY_ERRORS,
+    QueryVersion,
     ServiceDep,
     body_doc,
     body_kind,
@@ -27,7 +28,7 @@ router = APIRouter(tags=["inference"])
 @router.post(
     "/embed",
     response_model=EmbedResponse,
-    responses={**ERRORS, **npy_reply_doc("float32 [N, D] embeddings when Accept: application/x-npy")},
+    responses={**BODY_ERRORS, **npy_reply_doc("float32 [N, D] embeddings when Accept: application/x-npy")},
     openapi_extra=body_doc(
         EmbedRequest, "uint8 [N, H, W, 3] npy array; model and version as query parameters"
     ),
@@ -37,7 +38,7 @@ async def embed(
     response: Response,
     service: ServiceDep,
     model: str | None = Query(default=None, description="model name (npy bodies)"),
-    version: int | None = Query(default=None, ge=1, description="pinned version (npy bodies)"),
+    version: QueryVersion = None,
 ) -> Any:
     """Embed images with the active (or pinned) version of a model."""
     raw = await request.body()

@@ -9,7 +9,10 @@ from fastapi import APIRouter, Depends, Path, Request, Response
 from metric.wire import NPY_MEDIA_TYPE, encode_npy, encode_png
 from service import goal_ops
 from service.api.deps import (
+    ADMIN_ERRORS,
+    BODY_ERRORS,
     ERRORS,
+    BearerDep,
     ServiceDep,
     body_doc,
     body_kind,
@@ -19,19 +22,21 @@ from service.api.deps import (
     parse_npy,
     require_admin,
 )
-from service.api.schemas import GoalInfo, GoalList, GoalRequest
+from service.api.schemas import GOAL_ID_SCHEMA, GoalInfo, GoalList, GoalRequest
 from service.goal_ops import goal_dict, goal_id_or_400
 from service.goals import GOAL_ID_RULE, Goal
 
 router = APIRouter(prefix="/goals", tags=["goals"])
 
-GoalId = Path(description=f"goal id: {GOAL_ID_RULE}")
+# The rule is in the schema only: the route checks it, so that a bad id is wire.md's 400 naming it.
+GoalId = Path(description=f"goal id: {GOAL_ID_RULE}", json_schema_extra=GOAL_ID_SCHEMA)
 
 
-async def goal_writer(request: Request, service: ServiceDep) -> None:
-    """Goal writes need the admin token only when admin_goal_writes is set."""
+async def goal_writer(service: ServiceDep, credentials: BearerDep) -> None:
+    """Goal writes need the admin token only when admin_goal_writes is set (the OpenAPI then says
+    the bearer scheme is required, else optional: service/api/openapi.py)."""
     if service.settings.admin_goal_writes:
-        await require_admin(request, service)
+        await require_admin(service, credentials)
 
 
 def info(goal: Goal, with_image: bool = False) -> GoalInfo:
@@ -43,18 +48,16 @@ def info(goal: Goal, with_image: bool = False) -> GoalInfo:
 @router.put(
     "/{goal_id}",
     response_model=GoalInfo,
-    responses=ERRORS,
+    responses={**ADMIN_ERRORS, **BODY_ERRORS},
     dependencies=[Depends(goal_writer)],
     openapi_extra=body_doc(GoalRequest, "uint8 [H, W, 3] (or [1, H, W, 3]) npy array"),
 )
 async def put_goal(request: Request, service: ServiceDep, goal_id: str = GoalId) -> GoalInfo:
     """Register (or replace) a goal image under an id."""
     goal_id_or_400(goal_id)
+    kind = body_kind(request)
     raw = await request.body()
-    if body_kind(request) == "json":
-        image = decode_one_png(parse_json(raw, GoalRequest).image, "image")
-    else:
-        image = parse_npy(raw)
+    image = decode_one_png(parse_json(raw, GoalRequest).image, "image") if kind == "json" else parse_npy(raw)
     return info(goal_ops.put_goal(service.registry, goal_id, image))
 
 
@@ -73,7 +76,12 @@ async def get_goal(request: Request, service: ServiceDep, goal_id: str = GoalId)
     return info(goal, with_image=True)
 
 
-@router.delete("/{goal_id}", response_model=GoalInfo, responses=ERRORS, dependencies=[Depends(goal_writer)])
+@router.delete(
+    "/{goal_id}",
+    response_model=GoalInfo,
+    responses={**ADMIN_ERRORS, **ERRORS},
+    dependencies=[Depends(goal_writer)],
+)
 async def delete_goal(service: ServiceDep, goal_id: str = GoalId) -> GoalInfo:
     """Remove a goal; returns what was removed."""
     return info(goal_ops.delete_goal(service.registry, goal_id))

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from anyio import to_thread
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 
-from service.api.deps import ERRORS, AdminDep, ServiceDep
+from service.api.deps import ADMIN_ERRORS, BODY_ERRORS, ERRORS, AdminDep, ServiceDep, body_kind, parse_json
 from service.api.schemas import ActivateRequest, ModelInfo, ModelList
+from service.errors import ServiceError
 
 router = APIRouter(prefix="/models", tags=["models"])
 
@@ -30,14 +31,32 @@ async def get_model(name: str, service: ServiceDep) -> ModelInfo:
     return ModelInfo.model_validate(service.registry.describe(name))
 
 
+ACTIVATE_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {
+                "schema": ActivateRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            }
+        },
+    }
+}
+
+
 @router.post(
     "/{name}/activate",
     response_model=ModelInfo,
-    responses={401: {"description": "no or wrong token"}, **ERRORS},
+    responses={**ADMIN_ERRORS, **BODY_ERRORS},
     dependencies=[AdminDep],
+    openapi_extra=ACTIVATE_BODY,
 )
-async def activate(name: str, body: ActivateRequest, service: ServiceDep) -> ModelInfo:
+async def activate(name: str, request: Request, service: ServiceDep) -> ModelInfo:
     """Make a version active, loading and verifying it first if needed (admin; also rolls back)."""
+    # Parsed here rather than by FastAPI, which takes a body without Content-Type for JSON: wire.md
+    # promises a 415 for it, and the token is checked (AdminDep) before the body is looked at.
+    if body_kind(request) != "json":
+        raise ServiceError(415, 'activate takes an application/json body {"version": <int>}')
+    body = parse_json(await request.body(), ActivateRequest)
     # Loading reads and hashes files and runs a warm-up pass: keep it off the event loop.
     await to_thread.run_sync(service.registry.activate, name, body.version)
     return ModelInfo.model_validate(service.registry.describe(name))

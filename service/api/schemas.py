@@ -2,32 +2,63 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+
+from metric.reward import RewardTransform
+from service.goals import GOAL_ID_MAX, GOAL_ID_PATTERN, GOAL_ID_RULE
 
 B64_PNG = "base64 (standard alphabet, padded) of an 8-bit RGB PNG"
+# Schema only: the PNG and the goal-id rule are checked by the routes, whose 400 names the image or
+# the id (docs/wire.md); pydantic would answer a 422 about a pattern.
+B64Png = Annotated[str, WithJsonSchema({"type": "string", "format": "byte", "description": B64_PNG})]
+GOAL_ID_SCHEMA = {
+    "type": "string",
+    "pattern": GOAL_ID_PATTERN,
+    "maxLength": GOAL_ID_MAX,
+    "description": GOAL_ID_RULE,
+}
+GoalIdStr = Annotated[str, WithJsonSchema(GOAL_ID_SCHEMA)]
+
+
+def json_number(value: object) -> object:
+    """A version is a JSON number: "2" and true are 422s (over Zenoh too), not version 2.
+
+    2.0 is version 2: JSON has one number type, JSON Schema's "integer" is any number without a
+    fraction, and a JavaScript client cannot send 2 and 2.0 apart. 2.5 is a 422 (pydantic)."""
+    if isinstance(value, str | bool):
+        raise ValueError(
+            f"must be an integer >= 1, not a {'string' if isinstance(value, str) else 'boolean'}"
+        )
+    return value
+
+
+Version = Annotated[int, Field(ge=1), BeforeValidator(json_number)]
 
 
 class Pin(BaseModel):
     model_config = ConfigDict(extra="forbid", protected_namespaces=())
 
     model: str | None = Field(default=None, description="model name (default: the server's first model)")
-    version: int | None = Field(
+    version: Version | None = Field(
         default=None,
-        ge=1,
         description="pin a version present in the repository (loaded on demand; default: the active one)",
     )
 
 
 class EmbedRequest(Pin):
-    images: list[str] = Field(min_length=1, description=f"images, each {B64_PNG}")
+    images: list[B64Png] = Field(min_length=1, description=f"images, each {B64_PNG}")
 
 
 class RewardRequest(Pin):
-    images: list[str] = Field(min_length=1, description=f"observations, each {B64_PNG}")
-    goal_id: str | None = Field(default=None, description="a registered goal")
-    goal_image: str | None = Field(default=None, description=f"a goal image, {B64_PNG}")
+    images: list[B64Png] = Field(min_length=1, description=f"observations, each {B64_PNG}")
+    goal_id: GoalIdStr | None = Field(default=None, description="a registered goal")
+    goal_image: B64Png | None = Field(default=None, description=f"a goal image, {B64_PNG}")
+    reward_transform: RewardTransform | None = Field(
+        default=None,
+        description="neg-distance (-d) or paper (-exp(d)); default: the model's manifest's reward_transform",
+    )
 
 
 class GoalRequest(BaseModel):
@@ -35,13 +66,13 @@ class GoalRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    image: str = Field(description=f"the goal image, {B64_PNG}")
+    image: B64Png = Field(description=f"the goal image, {B64_PNG}")
 
 
 class ActivateRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    version: int = Field(ge=1, description="version to make active (loaded first if needed)")
+    version: Version = Field(description="version to make active (loaded first if needed)")
 
 
 class Computed(BaseModel):
@@ -56,17 +87,22 @@ class EmbedResponse(Computed):
 
 
 class RewardResponse(Computed):
-    rewards: list[float] = Field(description="-exp(Huber_delta(f(o) - f(g))) per image")
-    distances: list[float] = Field(description="Huber_delta(f(o) - f(g)) per image")
+    rewards: list[float] = Field(
+        description="per image: -distance (neg-distance) or -exp(distance) (paper), as reward_transform says"
+    )
+    distances: list[float] = Field(
+        description="Huber_delta(f(o) - f(g)) per image, summed or averaged over dims"
+    )
+    reward_transform: RewardTransform = Field(description="the transform that made rewards from distances")
 
 
 class GoalInfo(BaseModel):
-    goal_id: str
+    goal_id: GoalIdStr
     height: int
     width: int
     revision: int
     updated_at: str
-    image: str | None = Field(default=None, description=f"{B64_PNG} (GET of one goal only)")
+    image: B64Png | None = Field(default=None, description=f"{B64_PNG} (GET of one goal only)")
 
 
 class GoalList(BaseModel):

@@ -11,10 +11,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 from service_helpers import (
     cycle_versions,
-    direct_embeddings,
+    direct_rewards,
     free_port,
     images,
     make_repo,
@@ -24,7 +23,6 @@ from service_helpers import (
     zenoh_peer,
 )
 
-from metric.reward import distance, reward_from_distance
 from metric.wire import (
     NPY_MEDIA_TYPE,
     decode_attachment,
@@ -47,12 +45,7 @@ def test_swaps_under_load_fail_no_request_and_label_every_reply(tmp_path: Path) 
         repo, keep_versions=2, max_delay_ms=1.0, zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"]
     )
     obs, goal = images(2, seed=30), images(1, seed=31)[0]
-    want = {}
-    for v in (1, 2, 3):
-        emb = direct_embeddings(repo, v, np.concatenate([obs, goal[None]]))
-        want[v] = reward_from_distance(
-            distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))
-        ).numpy()
+    want = {v: direct_rewards(repo, v, obs, goal)[0] for v in (1, 2, 3)}
 
     with running(settings) as server:
         with server.client() as admin:

@@ -20,8 +20,9 @@ import numpy as np
 import torch
 import uvicorn
 
-from metric.checkpoint import load_version, save_version, version_path
+from metric.checkpoint import load_version, read_manifest, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
+from metric.reward import RewardTransform, distance, reward_from_distance
 from metric.wire import encode_png
 from service.app import create_app
 from service.settings import Settings
@@ -63,6 +64,25 @@ def direct_embeddings(repo: Path, version: int, batch: np.ndarray, name: str = M
     encoder = load_version(version_path(repo, name, version)).encoder
     with torch.inference_mode():
         return encoder(torch.from_numpy(batch.copy())).numpy()
+
+
+def direct_rewards(
+    repo: Path,
+    version: int,
+    obs: np.ndarray,
+    goal: np.ndarray,
+    transform: RewardTransform | None = None,
+    name: str = MODEL,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The reference (rewards, distances) of `obs` against `goal`: the version's manifest says the
+    Huber delta, the reduction and, unless `transform` is given, the reward transform (save_version
+    writes "neg-distance" unless told otherwise, an old manifest without the field means "paper")."""
+    manifest = read_manifest(version_path(repo, name, version))
+    emb = direct_embeddings(repo, version, np.concatenate([obs, goal[None]]), name)
+    dist = distance(
+        torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]), manifest.huber_delta, manifest.reward_reduction
+    )
+    return reward_from_distance(dist, transform or manifest.reward_transform).numpy(), dist.numpy()
 
 
 class Server(NamedTuple):

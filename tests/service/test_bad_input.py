@@ -228,3 +228,112 @@ def test_bad_parameters_get_one_message_naming_them(server: Server, case: str) -
             r = client.post(path, content=encode_npy(images(1)), headers=NPY)
     assert r.status_code == 422, r.text
     assert isinstance(r.json()["detail"], str) and message in r.json()["detail"], r.json()
+
+
+BAD_GOAL_IDS = {
+    "path traversal": "../../etc/passwd",
+    "SQL": "x' OR '1'='1",
+    "a newline after a good id": "good\n",
+    "200k characters": "g" * 200_000,
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_GOAL_IDS))
+def test_a_reward_goal_id_breaking_the_rule_is_a_bounded_400(client: httpx.Client, case: str) -> None:
+    """The id rule first (wire.md's 400), not a lookup whose 404 quoted the id twice."""
+    goal_id = BAD_GOAL_IDS[case]
+    r = client.post("/v1/reward", json={"images": pngs(images(1)), "goal_id": goal_id})
+    assert r.status_code == 400 and "is invalid" in r.json()["detail"], r.text[:300]
+    assert len(r.content) < 500, len(r.content)
+    if len(goal_id) < 5000:  # a URL is no place for 200 kB: the server's HTTP parser refuses it first
+        r = client.post("/v1/reward", content=encode_npy(images(1)), params={"goal_id": goal_id}, headers=NPY)
+        assert r.status_code == 400 and "is invalid" in r.json()["detail"], r.text[:300]
+
+
+def test_client_values_are_quoted_cut_short(client: httpx.Client) -> None:
+    long = "m" * 100_000
+    replies = {
+        "model name": client.post("/v1/embed", json={"images": pngs(images(1)), "model": long}),
+        "model path": client.get(f"/v1/models/{long[:8000]}"),
+        "unknown field": client.post("/v1/embed", json={"images": pngs(images(1)), long: 1}),
+        "content type": client.post(
+            "/v1/embed", content=b"x", headers={"Content-Type": f"text/{long[:6000]}"}
+        ),
+        "goal id of a goal": client.get(f"/v1/goals/{long[:8000]}"),
+    }
+    for what, r in replies.items():
+        assert 400 <= r.status_code < 500, (what, r.status_code)
+        assert len(r.content) < 500, (what, len(r.content), r.text[:200])
+        assert "characters)" in r.json()["detail"], (what, r.text[:200])
+
+
+@pytest.mark.parametrize(
+    "request_line",
+    [
+        ("POST", "/v1/embed"),
+        ("POST", "/v1/reward"),
+        ("PUT", "/v1/goals/no-type"),
+        ("POST", "/v1/models/reacher/activate"),
+    ],
+)
+def test_a_body_without_content_type_is_415(server: Server, request_line: tuple[str, str]) -> None:
+    """wire.md promises 415 for a body of no declared type, rather than guessing it is JSON."""
+    method, path = request_line
+    with server.client() as client:
+        request = client.build_request(method, path, content=b'{"version": 1}', headers=server.admin())
+        assert "content-type" not in request.headers  # httpx sets none for raw bytes
+        r = client.send(request)
+    assert r.status_code == 415, r.text
+    assert "application/json" in r.json()["detail"]
+    if "activate" not in path:
+        assert NPY_MEDIA_TYPE in r.json()["detail"]
+
+
+VERSIONS: dict[str, tuple[dict[str, object], str | None]] = {
+    "a string": ({"version": "1"}, None),
+    "a leading zero": ({"version": "01"}, None),
+    "a boolean": ({"version": True}, None),
+    "a fraction": ({"version": 1.5}, None),
+    "query with a leading zero": ({}, "01"),
+    "query as a float": ({}, "1.0"),
+    "query with a sign": ({}, "+1"),
+}
+
+
+@pytest.mark.parametrize("case", list(VERSIONS))
+def test_a_version_of_the_wrong_type_is_422(client: httpx.Client, case: str) -> None:
+    """One rule over HTTP and Zenoh: a JSON number without a fraction; in a query, plain digits."""
+    fields, query = VERSIONS[case]
+    if query is None:
+        r = client.post("/v1/embed", json={"images": pngs(images(1)), **fields})
+    else:
+        r = client.post("/v1/embed", content=encode_npy(images(1)), params={"version": query}, headers=NPY)
+    assert r.status_code == 422, r.text
+    assert "'version'" in r.json()["detail"], r.json()
+
+
+def test_a_version_of_the_wrong_type_is_422_in_activate(server: Server, client: httpx.Client) -> None:
+    for value in ("2", True, 1.5):
+        r = client.post(f"/v1/models/{MODEL}/activate", json={"version": value}, headers=server.admin())
+        assert r.status_code == 422 and "'version'" in r.json()["detail"], r.text
+    assert client.get("/readyz").json()["active"] == {MODEL: 2}
+
+
+def test_a_whole_number_written_with_a_fraction_is_that_version(client: httpx.Client) -> None:
+    """JSON has one number type (JSON Schema's integer includes 1.0): 1.0 pins version 1, as over Zenoh."""
+    r = client.post("/v1/embed", json={"images": pngs(images(1)), "version": 1.0})
+    assert r.status_code == 200 and r.json()["version"] == 1, r.text
+
+
+def test_errors_do_not_show_the_servers_folders(server: Server, client: httpx.Client) -> None:
+    r = client.post(f"/v1/models/{MODEL}/activate", json={"version": 99}, headers=server.admin())
+    assert r.status_code == 404 and "no version 99" in r.json()["detail"], r.text
+    repo = str(server.settings.repo)
+    for text in (r.text, client.get("/v1/models").text):
+        assert repo not in text and str(server.settings.repo.parent) not in text
+
+
+def test_an_empty_goal_id_is_a_400_even_beside_a_goal_image(client: httpx.Client) -> None:
+    image = encode_png(images(1)[0])
+    r = client.post("/v1/reward", json={"images": pngs(images(1)), "goal_id": "", "goal_image": image})
+    assert r.status_code == 400 and "goal_id '' is invalid" in r.json()["detail"], r.text

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from service_helpers import (
     MODEL,
     Server,
     add_version,
     direct_embeddings,
+    direct_rewards,
     images,
     make_repo,
     pngs,
@@ -23,7 +23,6 @@ from service_helpers import (
     wait_until,
 )
 
-from metric.reward import distance, reward_from_distance
 from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy, encode_png
 
 
@@ -35,8 +34,7 @@ def swap_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
 
 
 def expected(repo: Path, version: int, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    emb = direct_embeddings(repo, version, np.concatenate([obs, goal[None]]))
-    return reward_from_distance(distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))).numpy()
+    return direct_rewards(repo, version, obs, goal)[0]
 
 
 def test_swaps_under_load_fail_no_request(swap_server: Server) -> None:

@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import httpx
 import numpy as np
 import pytest
-import torch
-from service_helpers import MODEL, SIZE, Server, direct_embeddings, images, pngs
+from service_helpers import (
+    MODEL,
+    SIZE,
+    Server,
+    direct_embeddings,
+    direct_rewards,
+    images,
+    make_repo,
+    pngs,
+    settings_for,
+)
 
-from metric.reward import distance, reward_from_distance
 from metric.wire import NPY_MEDIA_TYPE, decode_npy, decode_png, encode_npy, encode_png
+from service.app import create_app
 
 NPY = {"Content-Type": NPY_MEDIA_TYPE}
 
@@ -17,9 +28,7 @@ NPY = {"Content-Type": NPY_MEDIA_TYPE}
 def expected_rewards(
     server: Server, version: int, obs: np.ndarray, goal: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    emb = direct_embeddings(server.settings.repo, version, np.concatenate([obs, goal[None]]))
-    dist = distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))
-    return reward_from_distance(dist).numpy(), dist.numpy()
+    return direct_rewards(server.settings.repo, version, obs, goal)
 
 
 def test_health_ready_and_metrics(client: httpx.Client) -> None:
@@ -214,3 +223,63 @@ def test_activate_and_roll_back(server: Server, client: httpx.Client) -> None:
         client.post(f"/v1/models/{MODEL}/activate", json={"version": 7}, headers=server.admin()).status_code
         == 404
     )
+
+
+@pytest.mark.parametrize(
+    ("path", "method", "allowed"),
+    [
+        ("/v1/goals/some-goal", "POST", {"GET", "PUT", "DELETE"}),
+        ("/v1/goals/some-goal", "PATCH", {"GET", "PUT", "DELETE"}),
+        ("/v1/goals", "DELETE", {"GET"}),
+        (f"/v1/models/{MODEL}/activate", "GET", {"POST"}),
+        ("/v1/reward", "PUT", {"POST"}),
+    ],
+)
+def test_405_allows_every_method_of_the_path(
+    client: httpx.Client, path: str, method: str, allowed: set[str]
+) -> None:
+    """Starlette named only the first matching route's methods: `Allow: PUT` on /v1/goals/{id}."""
+    r = client.request(method, path)
+    assert r.status_code == 405, r.text
+    assert {m.strip() for m in r.headers["Allow"].split(",")} == allowed
+    assert method in r.json()["detail"]
+
+
+def test_openapi_states_the_rules(server: Server, client: httpx.Client) -> None:
+    spec = client.get("/openapi.json").json()
+    goal_id = next(
+        p for p in spec["paths"]["/v1/goals/{goal_id}"]["get"]["parameters"] if p["name"] == "goal_id"
+    )
+    rule = {"pattern": "^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$", "maxLength": 128}
+    assert rule.items() <= goal_id["schema"].items()
+    reward = spec["paths"]["/v1/reward"]["post"]
+    body = reward["requestBody"]["content"]["application/json"]["schema"]["properties"]
+    assert rule.items() <= body["goal_id"]["anyOf"][0].items()
+    query = {p["name"]: p["schema"] for p in reward["parameters"]}
+    assert rule.items() <= query["goal_id"]["anyOf"][0].items()
+    assert query["version"]["anyOf"][0] == {"type": "integer", "minimum": 1}
+    # Base64 PNGs are strings of format byte; a JSON batch holds at most max_batch of them.
+    assert body["images"]["items"]["format"] == "byte" and body["goal_image"]["anyOf"][0]["format"] == "byte"
+    assert body["images"]["maxItems"] == server.settings.max_batch
+    assert body["reward_transform"]["anyOf"][0]["enum"] == ["neg-distance", "paper"]
+    assert spec["components"]["securitySchemes"]["HTTPBearer"] == {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "the server's DPN_ADMIN_TOKEN",
+    }
+    activate = spec["paths"]["/v1/models/{name}/activate"]["post"]
+    assert activate["security"] == [{"HTTPBearer": []}] and "401" in activate["responses"]
+    # This server does not set admin_goal_writes: a token is accepted on goal writes, not required.
+    for method in ("put", "delete"):
+        operation = spec["paths"]["/v1/goals/{goal_id}"][method]
+        assert operation["security"] == [{"HTTPBearer": []}, {}] and "401" in operation["responses"]
+    assert "security" not in spec["paths"]["/v1/goals/{goal_id}"]["get"]
+    assert (
+        "415" in reward["responses"] and "415" not in spec["paths"]["/v1/models/{name}"]["get"]["responses"]
+    )
+
+
+def test_openapi_requires_the_token_on_goal_writes_where_the_server_does(tmp_path: Path) -> None:
+    app = create_app(settings_for(make_repo(tmp_path, versions=1), admin_goal_writes=True))
+    for method in ("put", "delete"):
+        assert app.openapi()["paths"]["/v1/goals/{goal_id}"][method]["security"] == [{"HTTPBearer": []}]

@@ -9,12 +9,12 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
-import torch
 from service_helpers import (
     MODEL,
     Server,
     add_version,
     direct_embeddings,
+    direct_rewards,
     images,
     make_repo,
     pngs,
@@ -24,7 +24,6 @@ from service_helpers import (
 )
 
 from metric.checkpoint import version_path
-from metric.reward import distance, reward_from_distance
 
 PIN_IDLE_S = 2.0  # long enough that a loaded machine's pauses don't free 1's slot mid-test
 
@@ -73,8 +72,7 @@ def test_a_pinned_present_version_is_loaded_and_a_flood_of_pins_is_bounded(pin_s
         r = embed(client, 1, obs)
         assert r.status_code == 200 and r.json()["version"] == 1, r.text
         np.testing.assert_allclose(r.json()["embeddings"], direct_embeddings(repo, 1, obs), atol=1e-5)
-        emb = direct_embeddings(repo, 1, np.concatenate([obs, goal[None]]))
-        want = reward_from_distance(distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))).numpy()
+        want, _ = direct_rewards(repo, 1, obs, goal)
         r = client.post("/v1/reward", json={"images": pngs(obs), "goal_id": "pinned", "version": 1})
         np.testing.assert_allclose(r.json()["rewards"], want, rtol=1e-4)
         assert loaded(client) == [1, 3] and client.get("/readyz").json()["active"] == {MODEL: 3}

@@ -43,6 +43,18 @@ def rehash(folder: Path) -> None:
     (folder / MANIFEST).write_text(json.dumps(manifest))
 
 
+def renumber(folder: Path, version: int) -> None:
+    manifest = json.loads((folder / MANIFEST).read_text())
+    manifest["version"] = version  # outside the hashed weights: the folder stays good
+    (folder / MANIFEST).write_text(json.dumps(manifest))
+
+
+def another_version(folder: Path) -> None:
+    """A copy of version 1's folder under a new number (a hand-made rollback gone wrong): served as
+    that number, it would answer requests pinned to it with version 1's weights."""
+    renumber(folder, 1)
+
+
 def truncated(folder: Path) -> None:
     data = (folder / WEIGHTS).read_bytes()
     (folder / WEIGHTS).write_bytes(data[: len(data) // 2])
@@ -86,6 +98,7 @@ CASES: dict[str, tuple[Callable[[Path], None], str]] = {
     "pickle as weights": (pickle_weights, "not a safetensors file"),
     "torch.save as weights": (torch_pickle_weights, "not a safetensors file"),
     "NaN weights": (nan_weights, "NaN"),
+    "manifest of another version": (another_version, "says version 1 but its folder is version"),
 }
 
 
@@ -105,8 +118,9 @@ def test_a_bad_version_is_refused_and_the_active_one_serves_on(poll_server: Serv
         # Corrupted in a scratch repository, then moved in whole: the poller never sees it half-made.
         scratch = repo.parent / f"scratch-{case.replace(' ', '-')}"
         made = add_version(scratch, seed=7)
-        corrupt(version_path(scratch, MODEL, made))
         bad = max(list_versions(repo, MODEL)) + 1
+        renumber(version_path(scratch, MODEL, made), bad)  # so that only `corrupt` is wrong with it
+        corrupt(version_path(scratch, MODEL, made))
         version_path(scratch, MODEL, made).rename(version_path(repo, MODEL, bad))
 
         def refused_reason() -> str | None:
@@ -114,7 +128,9 @@ def test_a_bad_version_is_refused_and_the_active_one_serves_on(poll_server: Serv
             return next((v["refused"] for v in versions if v["version"] == bad), None)
 
         wait_until(lambda: refused_reason() is not None, f"version {bad} to be refused")
-        assert reason in (refused_reason() or "")
+        assert reason in (refused_reason() or ""), refused_reason()
+        # Named as <name>/<version>/<file>: the server's folders are none of the client's business.
+        assert str(repo.parent) not in (refused_reason() or "")
         assert client.get("/readyz").json() == {"ready": True, "active": {MODEL: 1}}
         assert refused_count(client.get("/metrics").text) == refused_before + 1
         r = client.post("/v1/embed", json={"images": pngs(images(2))})

@@ -52,8 +52,11 @@ def test_a_removed_version_is_forgotten_and_its_number_never_reused(tmp_path: Pa
 
 def test_a_version_refused_while_being_copied_is_loaded_once_the_copy_ends(tmp_path: Path) -> None:
     repo = make_repo(tmp_path, versions=1)
+    # The copy's manifest must say version 2, the folder it goes into (load_version refuses others).
+    add_version(tmp_path / "elsewhere", seed=4)
     source = add_version(tmp_path / "elsewhere", seed=5)
     src = version_path(tmp_path / "elsewhere", MODEL, source)
+    assert source == 2
     with running(settings_for(repo, poll_interval_s=0.05)) as server, server.client() as client:
         # `cp -r` as a user types it, caught half-way: the manifest is there, the weights not yet.
         target = version_path(repo, MODEL, 2)

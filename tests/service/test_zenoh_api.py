@@ -9,17 +9,16 @@ from typing import Any
 
 import numpy as np
 import pytest
-import torch
 from service_helpers import (
     MODEL,
     Server,
     direct_embeddings,
+    direct_rewards,
     images,
     make_repo,
     zenoh_service,
 )
 
-from metric.reward import distance, reward_from_distance
 from metric.wire import FRAME_MEDIA_TYPE, decode_frames, encode_attachment, encode_frames, encode_png
 
 NS = "test/dpn"
@@ -79,12 +78,11 @@ def test_zenoh_embed_matches_http_and_a_direct_pass(zserver: tuple[Server, Any])
 def test_zenoh_reward_with_goal_image_and_goal_id(zserver: tuple[Server, Any]) -> None:
     server, session = zserver
     obs, goal = images(4, seed=61), images(1, seed=62)[0]
-    emb = direct_embeddings(server.settings.repo, 2, np.concatenate([obs, goal[None]]))
-    dist = distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))
+    want_r, want_d = direct_rewards(server.settings.repo, 2, obs, goal)
     (rewards, distances), meta = ok(query(session, f"{NS}/reward", encode_frames(obs, goal)))
     assert meta["version"] == 2
-    np.testing.assert_allclose(rewards, reward_from_distance(dist).numpy(), rtol=1e-4)
-    np.testing.assert_allclose(distances, dist.numpy(), rtol=1e-4)
+    np.testing.assert_allclose(rewards, want_r, rtol=1e-4)
+    np.testing.assert_allclose(distances, want_d, rtol=1e-4)
     with server.client() as client:
         assert client.put("/v1/goals/zgoal", json={"image": encode_png(goal)}).status_code == 200
     (rewards_by_id, _), _ = ok(query(session, f"{NS}/reward", encode_frames(obs), {"goal_id": "zgoal"}))
@@ -144,8 +142,24 @@ BAD = {
         400,
         "not UTF-8 JSON",
     ),
-    "version not int": (encode_frames(images(1)), b'{"version": "2"}', 400, "'version' must be an integer"),
+    # A field of the wrong type is a 422, as in an HTTP JSON body.
+    "version a string": (encode_frames(images(1)), b'{"version": "2"}', 422, "'version' must be an integer"),
+    "version a bool": (encode_frames(images(1)), b'{"version": true}', 422, "'version' must be an integer"),
+    "version a fraction": (
+        encode_frames(images(1)),
+        b'{"version": 1.5}',
+        422,
+        "'version' must be an integer",
+    ),
+    "version zero": (encode_frames(images(1)), b'{"version": 0}', 422, "'version' must be an integer >= 1"),
+    "model a number": (encode_frames(images(1)), b'{"model": 3}', 422, "'model' must be a string"),
     "unknown model": (encode_frames(images(1)), b'{"model": "nope"}', 404, "unknown model 'nope'"),
+    "unknown model of 10^6 characters": (
+        encode_frames(images(1)),
+        encode_attachment({"model": "m" * 1_000_000}),
+        404,
+        "characters)",
+    ),
 }
 
 
@@ -161,6 +175,7 @@ def test_bad_zenoh_embed_gets_reply_err(zserver: tuple[Server, Any], case: str) 
     (reply,) = list(session.get(f"{NS}/embed", **kwargs))
     body = err(reply)
     assert body["status"] == status and message in body["detail"], body
+    assert len(reply.err.payload.to_bytes()) < 1000  # what the client sent is quoted cut short
 
 
 def test_bad_zenoh_reward_gets_reply_err(zserver: tuple[Server, Any]) -> None:
@@ -172,3 +187,54 @@ def test_bad_zenoh_reward_gets_reply_err(zserver: tuple[Server, Any]) -> None:
     assert two["status"] == 400 and "must be one image" in two["detail"]
     # ... and it still serves.
     ok(query(session, f"{NS}/embed", encode_frames(images(1))))
+
+
+def test_a_whole_number_written_with_a_fraction_is_that_version(zserver: tuple[Server, Any]) -> None:
+    """As over HTTP (JSON has one number type): 1.0 pins version 1."""
+    _, session = zserver
+    _, meta = ok(query(session, f"{NS}/embed", encode_frames(images(1)), {"version": 1.0}))
+    assert meta["version"] == 1
+
+
+BAD_GOAL_IDS = {
+    "path traversal": "../../etc/passwd",
+    "SQL": "x' OR '1'='1",
+    "a newline after a good id": "zgoal\n",
+    "10^7 characters": "g" * 10_000_000,
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_GOAL_IDS))
+def test_a_reward_goal_id_breaking_the_rule_is_a_bounded_400(zserver: tuple[Server, Any], case: str) -> None:
+    """The id rule first, as over HTTP: before, these were 404s quoting the id twice (20 MB for this one)."""
+    _, session = zserver
+    reply = query(session, f"{NS}/reward", encode_frames(images(1)), {"goal_id": BAD_GOAL_IDS[case]})
+    body = err(reply)
+    assert body["status"] == 400 and "is invalid" in body["detail"], body["detail"][:300]
+    assert len(reply.err.payload.to_bytes()) < 500
+
+
+def test_two_frames_and_a_goal_id_is_a_400(zserver: tuple[Server, Any]) -> None:
+    server, session = zserver
+    with server.client() as client:
+        assert client.put("/v1/goals/zgoal2", json={"image": encode_png(images(1)[0])}).status_code == 200
+    reply = query(session, f"{NS}/reward", encode_frames(images(2), images(1)[0]), {"goal_id": "zgoal2"})
+    body = err(reply)
+    assert body["status"] == 400 and "exactly one of goal_id and goal_image" in body["detail"], body
+
+
+def test_a_client_mode_session_with_raw_config_keys_is_served(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """What docs/wire.md tells a non-Python client to set: mode client, connect/endpoints, no scouting."""
+    import zenoh
+
+    repo = make_repo(tmp_path_factory.mktemp("client-mode"), versions=1)
+    with zenoh_service(repo, NS + "/client") as (_, _, endpoint):
+        config = zenoh.Config()
+        config.insert_json5("mode", '"client"')
+        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(config) as session:
+            (embeddings,), meta = ok(query(session, f"{NS}/client/embed", encode_frames(images(2))))
+    assert embeddings.shape == (2, 16) and meta == {"model": MODEL, "version": 1}

@@ -8,19 +8,17 @@ from typing import Any
 
 import numpy as np
 import pytest
-import torch
 from service_helpers import (
     SIZE,
     TOKEN,
     Server,
-    direct_embeddings,
+    direct_rewards,
     images,
     make_repo,
     pngs,
     zenoh_service,
 )
 
-from metric.reward import distance, reward_from_distance
 from metric.wire import (
     FRAME_MEDIA_TYPE,
     NPY_MEDIA_TYPE,
@@ -65,8 +63,7 @@ def err(reply: Any) -> tuple[int, str]:
 
 
 def expected_rewards(server: Server, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    emb = direct_embeddings(server.settings.repo, 2, np.concatenate([obs, goal[None]]))
-    return reward_from_distance(distance(torch.from_numpy(emb[:-1]), torch.from_numpy(emb[-1]))).numpy()
+    return direct_rewards(server.settings.repo, 2, obs, goal)[0]
 
 
 def test_registered_over_zenoh_used_over_http(gserver: tuple[Server, Any]) -> None:
@@ -127,12 +124,14 @@ def test_registered_over_http_used_over_zenoh(gserver: tuple[Server, Any]) -> No
     np.testing.assert_allclose(rewards, expected_rewards(server, obs, goal), rtol=1e-4)
 
 
-BAD = {
+BAD: dict[str, tuple[str, bytes | None, dict[str, Any], int, str]] = {
     "no token": ("put", encode_frames(images(1)[0]), {"goal_id": "g"}, 401, "token"),
     "wrong token": ("put", encode_frames(images(1)[0]), {"goal_id": "g", "token": "nope"}, 401, "wrong"),
     "delete without token": ("delete", None, {"goal_id": "g"}, 401, "token"),
-    "no goal_id": ("put", encode_frames(images(1)[0]), {"token": TOKEN}, 400, "goal_id"),
-    "goal_id not a string": ("get", None, {"goal_id": 7}, 400, "goal_id"),
+    # Missing or of the wrong type: 422, as a JSON field over HTTP.
+    "no goal_id": ("put", encode_frames(images(1)[0]), {"token": TOKEN}, 422, "'goal_id'"),
+    "goal_id not a string": ("get", None, {"goal_id": 7}, 422, "'goal_id' must be a string"),
+    "goal_id of 10^7 characters": ("get", None, {"goal_id": "g" * 10_000_000}, 400, "characters)"),
     "bad goal id": (
         "put",
         encode_frames(images(1)[0]),
@@ -172,7 +171,8 @@ def test_bad_goal_queries_get_reply_err_naming_the_problem(gserver: tuple[Server
     server, session = gserver
     op, payload, meta, status, words = BAD[case]
     got_status, detail = err(query(session, op, payload, meta))
-    assert (got_status, words in detail) == (status, True), detail
+    assert (got_status, words in detail) == (status, True), detail[:300]
+    assert len(detail) < 500
     with server.client() as client:
         assert client.get("/v1/goals/g").status_code == 404  # nothing was stored
         assert client.get("/readyz").status_code == 200
