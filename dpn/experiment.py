@@ -66,6 +66,16 @@ LOCATION_FIELDS = {"repo", "out", "name", "data", "threads", "device", "resume"}
 _MISSING = object()
 
 
+def same_training(
+    recorded: dict[str, Any], expected: dict[str, Any], absent: dict[str, Any], ignored: set[str]
+) -> bool:
+    """Whether a recorded training config is the one expected, on every field but `ignored`.
+
+    A field the record lacks was added to the trainer after that run, which then behaved as the
+    field's default (`absent`) does: new fields default to the old behaviour."""
+    return all(recorded.get(k, absent.get(k, _MISSING)) == v for k, v in expected.items() if k not in ignored)
+
+
 class Experiment:
     def __init__(self, cfg: ExperimentConfig) -> None:
         self.cfg, self.plan = cfg, make_plan(cfg)
@@ -168,10 +178,12 @@ class Experiment:
     def train(self, data: Path) -> dict[str, dict[str, Any]]:
         from metric.checkpoint import list_versions, read_manifest, version_path
         from sim.dataset import Dataset
-        from trainer.run_state import RESUME_FREE_FIELDS, STATE_JSON
+        from trainer.config import TrainConfig
+        from trainer.run_state import RESUME_FREE_FIELDS, STATE_JSON, config_dict
 
         start = self.stage(2, f"train {', '.join(self.plan.methods)} ({self.cfg.preset} preset)")
         dataset = Dataset.open(data)
+        absent = config_dict(TrainConfig())  # what a record made before a field existed means by it
         jobs, reused = [], []
         for method in self.plan.methods:
             expected = self._expected_training(method, data, dataset.manifest)
@@ -181,9 +193,7 @@ class Experiment:
                 # Compared on the config's fields: what the trainer records beyond them (e.g. how many
                 # processes trained it) says how it ran, not what it learns.
                 recorded = manifest.training_config
-                same = all(
-                    recorded.get(k, _MISSING) == v for k, v in expected.items() if k not in LOCATION_FIELDS
-                )
+                same = same_training(recorded, expected, absent, LOCATION_FIELDS)
                 if same and manifest.dataset_fingerprint == dataset.fingerprint:
                     self.say(f"reusing {method} version {versions[-1]}: same training config and dataset")
                     reused.append(method)
@@ -194,7 +204,7 @@ class Experiment:
                 state = json.loads((run_dir / STATE_JSON).read_text())
                 saved = state["config"]
                 if (
-                    all(saved.get(k) == v for k, v in expected.items() if k not in RESUME_FREE_FIELDS)
+                    same_training(saved, expected, absent, RESUME_FREE_FIELDS)
                     and state.get("dataset_fingerprint", dataset.fingerprint) == dataset.fingerprint
                     and int(state["step"]) <= int(expected["steps"])
                 ):

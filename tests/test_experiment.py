@@ -253,3 +253,19 @@ def test_sigterm_stops_the_runs_and_the_service_and_leaves_no_orphans(tmp_path: 
     assert b"interrupted" in (process.stderr.read() if process.stderr else b"")
     time.sleep(1)
     assert _processes_mentioning(str(out)) == []
+
+
+def test_a_model_trained_before_a_config_field_existed_is_reused() -> None:
+    from dpn.experiment import LOCATION_FIELDS, same_training
+    from trainer.config import TrainConfig, preset_config
+    from trainer.run_state import config_dict
+
+    absent = config_dict(TrainConfig())
+    expected = config_dict(preset_config("cpu"))
+    recorded = {k: v for k, v in expected.items() if k != "point_noise"}  # as if it did not exist yet
+    assert expected["point_noise"] == absent["point_noise"]
+    assert same_training(recorded, expected, absent, LOCATION_FIELDS)
+    # A recorded field that differs, or a new field set away from its default, is another training.
+    assert not same_training({**expected, "steps": -1}, expected, absent, LOCATION_FIELDS)
+    changed = {**expected, "beta": absent["beta"] + 1}
+    assert not same_training({k: v for k, v in expected.items() if k != "beta"}, changed, absent, set())
