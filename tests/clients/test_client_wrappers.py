@@ -176,7 +176,9 @@ def test_wrapper_rides_out_a_service_restart(tmp_path: Any, caplog: pytest.LogCa
     thread.start()
     with caplog.at_level("WARNING", logger="clients.http"):
         _, rewards, _, infos = venv.step(np.zeros((2, 2), np.float32))
-    assert restarted.is_set() and rewards.shape == (2,) and infos[0]["model_version"] == 2
+    # The step could only return from the new server; the thread notes it up once its readiness
+    # poll sees it, which can come a moment after this step's retry got through.
+    assert restarted.wait(10) and rewards.shape == (2,) and infos[0]["model_version"] == 2
     messages = [r.getMessage() for r in caplog.records]
     assert any("retry" in m for m in messages) and any("is back after" in m for m in messages)
     done.set()

@@ -57,7 +57,7 @@ class Reference:
         with torch.inference_mode():
             emb = loaded.encoder(torch.from_numpy(np.concatenate([frames, goal[None]])))
         dist = distance(emb[:-1], emb[-1], loaded.manifest.huber_delta, loaded.manifest.reward_reduction)
-        return reward_from_distance(dist).numpy(), dist.numpy()
+        return reward_from_distance(dist, loaded.manifest.reward_transform).numpy(), dist.numpy()
 
 
 def wait_until(check: Callable[[], Any], what: str, timeout: float = 60.0) -> Any:
