@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 ORACLE = "oracle"
-LEARNED_METHODS = ("dpn", "inverse", "vae", "pixel")
+LEARNED_METHODS = ("dpn", "inverse", "vae", "pixel", "temporal")
 DONE = "done.json"
 SPEC = "spec.json"
 PROGRESS = "progress.txt"

@@ -25,7 +25,7 @@ class TrainConfig:
     data: Path | None = None
     """Dataset folder written by `dpn collect` (required)."""
     method: str = "dpn"
-    """Which metric to learn: dpn, inverse, vae or pixel."""
+    """Which metric to learn: dpn, inverse, vae, pixel or temporal."""
     preset: str = "cpu"
     """Defaults to start from: paper (the paper's numbers), cpu (our measured winner), tiny (tests)."""
     steps: int = 6000
@@ -115,6 +115,16 @@ class TrainConfig:
     """VAE baseline: weight of its KL term."""
     inverse_forward_weight: float = 0.1
     """Inverse-model baseline: weight of the forward-consistency loss (Pathak et al.)."""
+    temporal_expectile: float = 0.95
+    """Temporal distance: expectile tau of its TD loss (0.5: the behaviour's value; toward 1: the shortest path; HILP: 0.95)."""
+    temporal_discount: float = 0.99
+    """Temporal distance: discount gamma; the trained d of a goal k steps away is (1 - gamma^k) / (1 - gamma)."""
+    temporal_future_goals: float = 0.625
+    """Temporal distance: fraction of goals drawn from the same episode's later frames, the rest at random (HILP: 0.625)."""
+    temporal_target_ema: float = 0.02
+    """Temporal distance: Polyak rate of the target encoder that forms the TD targets (HILP: 0.005, too slow for our step budgets)."""
+    temporal_head_dim: int = 32
+    """Temporal distance: linear head on the feature points, the served latent (0: the points; HILP's latent: 32)."""
 
     val_fraction: float = 0.1
     """Fraction of episodes held out for validation."""
@@ -193,7 +203,7 @@ _TINY = dataclasses.replace(
 )
 
 PRESETS: dict[str, TrainConfig] = {"paper": _PAPER, "cpu": _CPU, "tiny": _TINY}
-METHOD_NAMES = ("dpn", "inverse", "vae", "pixel")
+METHOD_NAMES = ("dpn", "inverse", "vae", "pixel", "temporal")
 
 # The presets are DPN's. The baselines keep what they were measured with (docs/results.md): the
 # `cpu` preset's steps and clip from before DPN's clip, which was tested on DPN alone, and unweighted
@@ -203,7 +213,14 @@ BASELINE_OVERRIDES: dict[str, dict[str, Any]] = {
 }
 
 
+# The temporal distance keeps the baselines' `cpu` settings but its steps: 4,000 is what its
+# reacher row was measured with, on a budget that shared two cores (docs/method.md, "Temporal distance").
+TEMPORAL_OVERRIDES: dict[str, dict[str, Any]] = {"cpu": {"steps": 4000}}
+
+
 def preset_config(preset: str, method: str = "dpn") -> TrainConfig:
     """The defaults of `dpn train --preset PRESET --method METHOD`."""
     overrides = BASELINE_OVERRIDES.get(preset, {}) if method != "dpn" else {}
+    if method == "temporal":
+        overrides = {**overrides, **TEMPORAL_OVERRIDES.get(preset, {})}
     return dataclasses.replace(PRESETS[preset], **overrides)

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from metric.encoder import EncoderConfig
-from sim.dataset import Segment
 
 if TYPE_CHECKING:
     from trainer.config import TrainConfig
@@ -33,18 +32,39 @@ class Batch(NamedTuple):
     obs_end: Tensor  # uint8 [B,S,S,3]
     state_start: Tensor  # float32 [B,D]
     state_end: Tensor  # float32 [B,D]
+    # Only a sampler that draws goals fills these (trainer.temporal.GoalSegment); the others leave None.
+    goal: Tensor | None = None  # uint8 [B,S,S,3]
+    goal_steps: Tensor | None = None  # int64 [B]
 
 
-def to_batch(segment: Segment, device: torch.device | str) -> Batch:
+class SegmentLike(Protocol):
+    """What `to_batch` reads: a `sim.dataset.Segment`, or a method's own (trainer.temporal.GoalSegment)."""
+
+    @property
+    def obs_start(self) -> np.ndarray: ...
+    @property
+    def actions(self) -> np.ndarray: ...
+    @property
+    def obs_end(self) -> np.ndarray: ...
+    @property
+    def state_start(self) -> np.ndarray: ...
+    @property
+    def state_end(self) -> np.ndarray: ...
+
+
+def to_batch(segment: SegmentLike, device: torch.device | str) -> Batch:
     def put(array: np.ndarray) -> Tensor:
         return torch.from_numpy(np.ascontiguousarray(array)).to(device, non_blocking=True)
 
+    goal, goal_steps = getattr(segment, "goal", None), getattr(segment, "goal_steps", None)
     return Batch(
         obs_start=put(segment.obs_start),
         actions=put(segment.actions.astype(np.float32, copy=False)),
         obs_end=put(segment.obs_end),
         state_start=put(segment.state_start.astype(np.float32, copy=False)),
         state_end=put(segment.state_end.astype(np.float32, copy=False)),
+        goal=None if goal is None else put(goal),
+        goal_steps=None if goal_steps is None else put(goal_steps),
     )
 
 
@@ -77,6 +97,10 @@ class Method(nn.Module):
 
     def load_schedule_state(self, state: dict[str, int]) -> None:
         """Restore `schedule_state` on `--resume` (not on `--init-from`: its schedule starts afresh)."""
+
+    # A method whose batches need more than length-H windows (goals, say) defines
+    # `segment_sampler(episodes, indices, horizon)`, returning an object with `sample(batch, rng)`;
+    # trainer.train then draws training and validation batches from it instead of a SegmentSampler.
 
 
 MethodFactory = Callable[["TrainConfig", int, int], Method]
@@ -111,11 +135,18 @@ def _from_baselines(attr: str) -> MethodFactory:
     return build
 
 
+def _temporal(config: TrainConfig, action_dim: int, horizon: int) -> Method:
+    from trainer.temporal import TemporalDistance
+
+    return TemporalDistance(config, action_dim, horizon)
+
+
 METHODS: dict[str, MethodFactory] = {
     "dpn": _dpn,
     "inverse": _from_baselines("inverse"),
     "vae": _from_baselines("vae"),
     "pixel": _from_baselines("pixel"),
+    "temporal": _temporal,
 }
 
 

@@ -233,8 +233,10 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
     run_dir = Path(config.out or Path("runs") / name)
     run_dir.mkdir(parents=True, exist_ok=True)
     floors = action_floors(episodes["actions"][train_idx], config.horizon)
-    sampler = SegmentSampler(episodes, shard, config.horizon)
-    val_sampler = SegmentSampler(episodes, val_idx, config.horizon)
+    # A method whose batches carry more than windows (trainer.temporal's goals) brings its own sampler.
+    make_sampler = getattr(method, "segment_sampler", SegmentSampler)
+    sampler = make_sampler(episodes, shard, config.horizon)
+    val_sampler = make_sampler(episodes, val_idx, config.horizon)
     val_rng = np.random.default_rng(config.seed + 1)
     chunk = 4 * config.batch_size
     val_segments = [
