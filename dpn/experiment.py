@@ -33,6 +33,7 @@ from typing import Any
 
 import tyro
 
+from dpn.experiment_defaults import env_defaults
 from dpn.experiment_plan import (
     DONE,
     ORACLE,
@@ -358,7 +359,8 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 
 def main(argv: list[str]) -> int:
-    cfg = tyro.cli(ExperimentConfig, args=argv, prog="dpn experiment")
+    # Defaults per env (pusher and rope: the oracle-tuned SAC settings, docs/results.md); flags override them.
+    cfg = tyro.cli(ExperimentConfig, args=argv, prog="dpn experiment", default=env_defaults(argv))
     # `kill` (SIGTERM) stops it as Ctrl-C does: the running jobs and the service are stopped, not
     # orphaned. Background jobs of a non-interactive shell start with SIGINT ignored, so SIGTERM is
     # what schedulers and `timeout` send.

@@ -13,7 +13,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
 
 from pathlib import Path
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import mujoco
 import numpy as np
@@ -28,7 +28,17 @@ PUSHER_RANGE = 0.17  # |x|, |y| limit of the pusher centre (slide joint ranges i
 OBJECT_RANGE = 0.165  # |x|, |y| limit of the object centres
 MAX_SPEED = 0.3  # m/s at |action| = 1: motor gear / joint damping, checked against the XML
 MAX_OBS_SPEED = 0.5  # m/s, observation bound (a margin above MAX_SPEED for contact transients)
-PARK = 0.15  # the pusher waits at one of the corners (+-PARK, +-PARK) in goal images
+PARK = 0.15  # goal_pose="corner": the pusher waits at one of the corners (+-PARK, +-PARK)
+PUSHER_RADIUS, TARGET_RADIUS = 0.018, 0.026  # as in the XML
+# goal_pose="push": the pusher ends a straight push touching the target from behind, with the small gap
+# that `push_demo` leaves when it stops (measured in tests/test_pusher.py).
+PUSH_GAP = 0.002
+# The oracle's reward is -(target-to-goal + EFFECTOR_WEIGHT * pusher-to-where-the-goal-image-shows-it):
+# both are visible in the goal image, so it is what a perfect image metric would give. The pusher
+# term leads the pusher along the push before the target moves; it weighs less than the target so
+# that reaching the goal pose without the target never pays.
+EFFECTOR_WEIGHT = 0.5
+GoalPose = Literal["push", "corner"]
 
 
 class PusherTask(NamedTuple):
@@ -48,6 +58,7 @@ TASKS: tuple[PusherTask, ...] = (
     PusherTask(pusher=(-0.10, -0.13), target=(-0.05, -0.07), distractor=(-0.11, 0.04), goal=(0.07, -0.10)),
 )
 NUM_TASKS = len(TASKS)
+MIN_TASK_DISTANCE = 0.08  # every task's target starts at least this far from its goal
 
 # Random episodes (task=None): the pusher starts near the centre and both objects start within a
 # few centimetres of it, so random velocities (a ~7 cm random walk over 15 steps) often push them.
@@ -63,13 +74,17 @@ def _joint_addr(model: mujoco.MjModel, *names: str) -> npt.NDArray[np.intp]:
 
 
 class PusherEnv(MujocoEnv):
-    """Top-down pushing. Observation `[x, y, vx, vy]` of the pusher; action: its velocity in [-1, 1]².
+    """Top-down pushing. Observation: the pusher's `[x, y, vx, vy]`, then the target's and the
+    distractor's `(x, y)`; action: the pusher's velocity in [-1, 1]².
 
     Args:
         task: index into `TASKS`, or None for random object, pusher and goal positions per reset.
         image_size: side of the square rendered frames, in pixels.
         render_mode: "rgb_array" (frames as uint8 HxWx3) or None.
         frame_skip: physics steps (0.005 s each) per env step.
+        goal_pose: where `goal_image()` shows the pusher: "push", where a straight push of the target
+            to its goal ends (behind the target, on the side it pushed from); "corner", parked in the
+            corner farthest from the goal and the distractor (the first version's goal images).
     """
 
     TRUE_POS_NAMES: ClassVar[tuple[str, ...]] = ("target", "distractor")
@@ -80,8 +95,12 @@ class PusherEnv(MujocoEnv):
         image_size: int = 64,
         render_mode: str | None = "rgb_array",
         frame_skip: int = 20,
+        goal_pose: GoalPose = "push",
     ) -> None:
         self.task = check_task(task, NUM_TASKS)
+        if goal_pose not in ("push", "corner"):
+            raise ValueError(f"goal_pose must be 'push' or 'corner', got {goal_pose!r}")
+        self.goal_pose = goal_pose
         super().__init__(mujoco.MjModel.from_xml_path(str(XML_PATH)), image_size, render_mode, frame_skip)
         m = self.model
         self._pusher = _joint_addr(m, "pusher_x", "pusher_y")
@@ -93,10 +112,13 @@ class PusherEnv(MujocoEnv):
             raise RuntimeError(f"{XML_PATH}: pusher speed gear/damping {speed} differs from MAX_SPEED")
         self._goal = np.zeros(2)
         self._distractor_start = np.zeros(3)
+        self._target_start = np.zeros(2)
         self._goal_cache: tuple[tuple[float, ...], Frame] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        high = np.array([PUSHER_RANGE, PUSHER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED], dtype=np.float32)
+        high = np.array(
+            [PUSHER_RANGE, PUSHER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED, *[OBJECT_RANGE] * 4], dtype=np.float32
+        )
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
 
     @property
@@ -157,6 +179,7 @@ class PusherEnv(MujocoEnv):
         self.data.qpos[self._distractor] = (*distractor, yaw)
         self._goal = np.asarray(goal, dtype=np.float64)
         self._distractor_start = self.data.qpos[self._distractor].copy()
+        self._target_start = self.data.qpos[self._target].copy()
         mujoco.mj_forward(self.model, self.data)
         return self._obs(), self._info()
 
@@ -165,20 +188,42 @@ class PusherEnv(MujocoEnv):
         mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
         mujoco.mj_forward(self.model, self.data)  # positions-derived quantities describe this state
         info = self._info()
-        return self._obs(), -info["goal_distance"], False, False, info
+        reward = -(info["goal_distance"] + EFFECTOR_WEIGHT * info["pusher_goal_distance"])
+        return self._obs(), reward, False, False, info
 
     def goal_image(self) -> Frame:
-        """The target object at its goal, the distractor where it started, the pusher in a corner."""
-        key = (*self._goal, *self._distractor_start)
+        """The target object at its goal, the distractor where it started and the pusher at
+        `goal_pusher()`: the last frame of a push that reached the goal (or parked in a corner)."""
+        key = (*self._goal, *self._distractor_start, *self._target_start)
         if self._goal_cache is None or self._goal_cache[0] != key:
             goal = self.goal_data
             mujoco.mj_resetData(self.model, goal)
-            goal.qpos[self._pusher] = self.park_position()
+            goal.qpos[self._pusher] = self.goal_pusher()
             goal.qpos[self._target] = self._goal
             goal.qpos[self._distractor] = self._distractor_start
             mujoco.mj_forward(self.model, goal)
             self._goal_cache = (key, self.render_data(goal))
         return self._goal_cache[1].copy()
+
+    def push_direction(self) -> npt.NDArray[np.float64]:
+        """The axis (a unit vector along x or y) of the last, longer leg of `push_demo`'s push.
+
+        Table friction acts on each object slide separately, so a push turned less than ~35° from
+        an axis moves the target along that axis only: a demonstration pushes along one axis, then
+        the other, and ends behind the target on the axis that needed the longer push."""
+        push = self._goal - self._target_start
+        axis = int(np.argmax(np.abs(push)))
+        direction = np.zeros(2)
+        direction[axis] = 1.0 if push[axis] >= 0 else -1.0
+        return direction
+
+    def goal_pusher(self) -> Array:
+        """Where the goal image shows the pusher: touching the target at its goal from the side of
+        the straight push from the target's start ("push"), or `park_position()` ("corner")."""
+        if self.goal_pose == "corner":
+            return self.park_position()
+        behind = self._goal - (PUSHER_RADIUS + TARGET_RADIUS + PUSH_GAP) * self.push_direction()
+        return np.clip(behind, -PUSHER_RANGE, PUSHER_RANGE).astype(np.float32)
 
     def park_position(self) -> Array:
         """The corner where the pusher waits in the goal image: farthest from the goal and the distractor."""
@@ -214,7 +259,8 @@ class PusherEnv(MujocoEnv):
     def _obs(self) -> Array:
         xy = np.clip(self.data.qpos[self._pusher], -PUSHER_RANGE, PUSHER_RANGE)
         v = np.clip(self.data.qvel[self._pusher_dof], -MAX_OBS_SPEED, MAX_OBS_SPEED)
-        return np.concatenate([xy, v]).astype(np.float32)
+        objects = np.clip(self.true_positions().ravel(), -OBJECT_RANGE, OBJECT_RANGE)
+        return np.concatenate([xy, v, objects]).astype(np.float32)
 
     def _info(self) -> dict[str, Any]:
         target = self.data.qpos[self._target]
@@ -222,6 +268,45 @@ class PusherEnv(MujocoEnv):
         return {
             "goal_distance": float(np.linalg.norm(target - self._goal)),
             "distractor_displacement": float(np.linalg.norm(moved)),
+            "pusher_goal_distance": float(np.linalg.norm(self.data.qpos[self._pusher] - self.goal_pusher())),
             "pusher": self.pusher(),
             "target_object": self.target_object(),
         }
+
+
+def push_action(env: PusherEnv, tolerance: float = 0.005) -> Array:
+    """A scripted pusher: push the target along the shorter axis of its way to the goal, then along the
+    longer one (`push_direction()`), going round the target to get behind it for each leg."""
+    pusher, target = env.pusher().astype(np.float64), env.target_object().astype(np.float64)
+    left = env.goal - target
+    major = int(np.argmax(np.abs(env.push_direction())))
+    axis = 1 - major if abs(left[1 - major]) > tolerance else major
+    direction = np.zeros(2)
+    direction[axis] = np.sign(left[axis]) or 1.0
+    reach = PUSHER_RADIUS + TARGET_RADIUS
+    offset = pusher - target
+    along = float(offset @ direction)
+    side = offset - along * direction
+    step = MAX_SPEED * env.dt  # metres per step at |action| = 1
+    if along < -0.5 * reach and np.linalg.norm(side) < 0.25 * reach:  # behind it: push
+        # Half speed: a cylinder pushed at full speed runs ahead of the sphere and overshoots.
+        forward = direction * 0.5 * min(1.0, abs(left[axis]) / step)
+        action = (target - direction * reach - pusher) / step + forward
+    else:  # go behind it, round its side if the way there would run into it
+        aim = target - direction * (reach + 0.03)
+        gap = float(np.linalg.norm(side))
+        if along > -reach and gap < reach + 0.01:  # beside or ahead of it: first step out sideways
+            normal = side / gap if gap > 1e-6 else direction[::-1]
+            aim = target + normal * (reach + 0.02) + direction * along
+        action = (aim - pusher) / step
+    return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+def push_demo(env: PusherEnv, max_steps: int = 100, tolerance: float = 0.005) -> int:
+    """Run `push_action` from the env's current state until the target is within `tolerance` of its
+    goal (or `max_steps`); returns the steps taken. The state it ends in is what `goal_image()` shows."""
+    for steps in range(max_steps):
+        if env._info()["goal_distance"] < tolerance:
+            return steps
+        env.step(push_action(env))
+    return max_steps

@@ -53,17 +53,41 @@ def rope_shape(
 
 
 class RopeTask(NamedTuple):
-    """One fixed task: the rope's start and goal pearl positions [7, 2] and the gripper's start."""
+    """One fixed task: the rope's start pearl positions [7, 2], the gripper's start, and its goal.
+
+    The goal is either a given shape (`goal`, shown with the gripper parked in a corner) or, when
+    `demo` lists gripper positions, wherever that demonstration leaves the rope: the goal shape and
+    the goal image are then the last state and frame of the demonstration, the gripper included."""
 
     name: str
     start: npt.NDArray[np.float64]
-    goal: npt.NDArray[np.float64]
+    goal: npt.NDArray[np.float64] | None
     gripper: tuple[float, float]
+    demo: tuple[tuple[float, float], ...] = ()
+
+
+def sweep_demo(
+    start: tuple[float, float], towards: tuple[float, float], lift: float, sweeps: int = 6
+) -> tuple[tuple[float, float], ...]:
+    """Gripper positions that carry a straight rope centred on `start` a distance `lift` along the unit
+    vector `towards` (across the rope): from one side of the workspace to the other, just behind
+    the rope, each sweep a little further, so every pass lifts every pearl it runs under."""
+    centre, across = np.asarray(start, dtype=np.float64), np.asarray(towards, dtype=np.float64)
+    along = np.array([across[1], -across[0]])
+    reach = PEARL_RADIUS + GRIPPER_RADIUS
+    behind = [min(-reach - 0.005 + 0.022 * k, lift - reach) for k in range(sweeps + 1)]
+    points = [
+        centre + across * b + along * GRIPPER_RANGE * 0.93 * (-1) ** (k + 1) for k, b in enumerate(behind)
+    ]
+    return tuple((float(x), float(y)) for x, y in points)
 
 
 _STRAIGHT = np.zeros(NUM_PEARLS - 2)
+_UP = rope_shape(_STRAIGHT, centre=(0, -0.05))
+_RIGHT = rope_shape(_STRAIGHT, heading=np.pi / 2, centre=(-0.06, 0))
 # Shapes of constant turn (arcs: 5 x 0.6 rad, nearly a half circle) or of opposite turns (the S),
 # headed so that they are symmetric about the y axis, like the straight rope along x they start from.
+# Tasks 4 and 5 start 8 cm or more from a goal that a scripted demonstration reached.
 TASKS: tuple[RopeTask, ...] = (
     RopeTask("straight", rope_shape(np.full(5, -0.6), heading=1.5), rope_shape(_STRAIGHT), (-0.14, -0.14)),
     RopeTask("arc", rope_shape(_STRAIGHT), rope_shape(np.full(5, 0.6), heading=-1.5), (-0.14, -0.14)),
@@ -76,9 +100,12 @@ TASKS: tuple[RopeTask, ...] = (
         rope_shape(_STRAIGHT, centre=(0, 0.06)),
         (-0.14, -0.14),
     ),
+    RopeTask("swept up", _UP, None, (-0.14, -0.14), sweep_demo((0.0, -0.05), (0.0, 1.0), 0.10)),
+    RopeTask("swept right", _RIGHT, None, (-0.14, -0.14), sweep_demo((-0.06, 0.0), (1.0, 0.0), 0.10)),
 )
 NUM_TASKS = len(TASKS)
 TASK_NAMES = tuple(t.name for t in TASKS)
+MIN_TASK_DISTANCE = 0.08  # tasks 3-5 start at least this far (mean pearl distance) from their goal
 
 # Random shapes (task=None): turns uniform in +-RANDOM_TURN, centre within +-RANDOM_CENTRE.
 RANDOM_TURN = 0.6
@@ -146,7 +173,8 @@ def rope_xml() -> str:
 
 
 class RopeEnv(MujocoEnv):
-    """Top-down rope pushing. Observation `[x, y, vx, vy]` of the gripper; action: where it goes, in [-1, 1]².
+    """Top-down rope pushing. Observation: the gripper's `[x, y, vx, vy]`, then the 7 pearls' `(x, y)`;
+    action: where the gripper goes, in [-1, 1]².
 
     Args:
         task: index into `TASKS`, or None for a random start shape, goal shape and gripper start.
@@ -171,10 +199,14 @@ class RopeEnv(MujocoEnv):
         )
         self._goal = np.zeros((NUM_PEARLS, 2))
         self._gripper_velocity = np.zeros(2)
+        self._demo_gripper = np.zeros(2)
         self._goal_cache: tuple[bytes, Frame] | None = None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        high = np.array([GRIPPER_RANGE, GRIPPER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED], dtype=np.float32)
+        high = np.array(
+            [GRIPPER_RANGE, GRIPPER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED, *[PEARL_RANGE] * (2 * NUM_PEARLS)],
+            dtype=np.float32,
+        )
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
 
     @property
@@ -223,39 +255,64 @@ class RopeEnv(MujocoEnv):
             gripper = self._random_gripper(start)
         else:
             task = TASKS[self.task]
-            start, goal, gripper = task.start, task.goal, np.array(task.gripper)
+            start, gripper = task.start, np.array(task.gripper)
+            goal = task.goal if task.goal is not None else self._demo_goal(task)
         self._goal = goal.copy()
         self.set_positions(start, gripper)
         return self._obs(), self._info()
 
+    def _demo_goal(self, task: RopeTask) -> npt.NDArray[np.float64]:
+        """Play the task's demonstration in `goal_data`; its last state is the goal and its last frame
+        the goal image (rendered by `goal_image()` from that same state)."""
+        goal = self.goal_data
+        mujoco.mj_resetData(self.model, goal)
+        goal.qpos[self._xy] = task.start
+        goal.mocap_pos[0, :2] = task.gripper
+        mujoco.mj_forward(self.model, goal)
+        for point in task.demo:
+            self._move(goal, np.asarray(point, dtype=np.float64))
+        self._demo_gripper = goal.mocap_pos[0, :2].copy()
+        self._goal_cache = None
+        return goal.qpos[self._xy].copy()
+
     def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
-        start = self.data.mocap_pos[0, :2].copy()
-        end = np.clip(action, -1.0, 1.0).astype(np.float64) * GRIPPER_RANGE
+        start = self._move(self.data, np.clip(action, -1.0, 1.0).astype(np.float64) * GRIPPER_RANGE)
+        self._gripper_velocity = (self.data.mocap_pos[0, :2] - start) / self.dt
+        info = self._info()
+        return self._obs(), -info["goal_distance"], False, False, info
+
+    def _move(self, data: mujoco.MjData, end: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """One step of `data`: the gripper goes to `end`; returns where it started."""
+        start = data.mocap_pos[0, :2].copy()
         # A straight line at GRIPPER_SPEED (faster if a short frame_skip demands it: the gripper always
         # arrives), then it waits while the rope settles.
         moving = min(float(np.linalg.norm(end - start)) / (GRIPPER_SPEED * self.dt), 1.0)
         substeps = int(np.ceil(moving * self.frame_skip))
         for k in range(1, substeps + 1):
-            self.data.mocap_pos[0, :2] = start + (k / substeps) * (end - start)
-            mujoco.mj_step(self.model, self.data)
+            data.mocap_pos[0, :2] = start + (k / substeps) * (end - start)
+            mujoco.mj_step(self.model, data)
         if substeps < self.frame_skip:
-            mujoco.mj_step(self.model, self.data, nstep=self.frame_skip - substeps)
-        mujoco.mj_forward(self.model, self.data)  # positions-derived quantities describe this state
-        self._gripper_velocity = (self.data.mocap_pos[0, :2] - start) / self.dt
-        info = self._info()
-        return self._obs(), -info["goal_distance"], False, False, info
+            mujoco.mj_step(self.model, data, nstep=self.frame_skip - substeps)
+        mujoco.mj_forward(self.model, data)  # positions-derived quantities describe this state
+        return start
 
     def goal_image(self) -> Frame:
-        """The rope in the goal shape, at rest, with the gripper waiting in a corner away from it."""
+        """The rope in the goal shape, at rest, with the gripper at `goal_gripper()`: where the task's
+        demonstration left it (the demonstration's last frame), else waiting in a corner."""
         key = self._goal.tobytes()
         if self._goal_cache is None or self._goal_cache[0] != key:
             goal = self.goal_data
             mujoco.mj_resetData(self.model, goal)
             goal.qpos[self._xy] = self._goal
-            goal.mocap_pos[0, :2] = self.park_position()
+            goal.mocap_pos[0, :2] = self.goal_gripper()
             mujoco.mj_forward(self.model, goal)
             self._goal_cache = (key, self.render_data(goal))
         return self._goal_cache[1].copy()
+
+    def goal_gripper(self) -> Array:
+        """Where the goal image shows the gripper: where the demonstration ended, or `park_position()`."""
+        demo = self.task is not None and bool(TASKS[self.task].demo)
+        return self._demo_gripper.astype(np.float32) if demo else self.park_position()
 
     def park_position(self) -> Array:
         """The corner where the gripper waits in the goal image: the one farthest from the goal shape."""
@@ -286,7 +343,8 @@ class RopeEnv(MujocoEnv):
     def _obs(self) -> Array:
         xy = np.clip(self.data.mocap_pos[0, :2], -GRIPPER_RANGE, GRIPPER_RANGE)
         v = np.clip(self._gripper_velocity, -MAX_OBS_SPEED, MAX_OBS_SPEED)
-        return np.concatenate([xy, v]).astype(np.float32)
+        pearls = np.clip(self.data.qpos[self._xy].ravel(), -PEARL_RANGE, PEARL_RANGE)
+        return np.concatenate([xy, v, pearls]).astype(np.float32)
 
     def _info(self) -> dict[str, Any]:
         distance = float(np.linalg.norm(self.data.qpos[self._xy] - self._goal, axis=1).mean())

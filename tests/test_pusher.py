@@ -13,15 +13,20 @@ import sim
 from sim.collect import collect_episode, main
 from sim.dataset import Dataset
 from sim.pusher import (
+    EFFECTOR_WEIGHT,
     MAX_SPEED,
     MIN_OBJECT_SEPARATION,
+    MIN_TASK_DISTANCE,
     NUM_TASKS,
+    PUSHER_RADIUS,
     PUSHER_RANGE,
     RANDOM_OBJECT_GAP,
     RANDOM_OBJECT_RANGE,
+    TARGET_RADIUS,
     TASKS,
     VIEW,
     PusherEnv,
+    push_demo,
 )
 
 
@@ -49,8 +54,14 @@ def test_registered_and_made():
     env = gymnasium.make(sim.PUSHER_ID, image_size=32)
     assert env.spec is not None and env.spec.max_episode_steps == 100
     obs, info = env.reset(seed=0)
-    assert obs.shape == (4,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
-    assert {"goal_distance", "distractor_displacement", "pusher", "target_object"} <= set(info)
+    assert obs.shape == (8,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
+    assert {
+        "goal_distance",
+        "distractor_displacement",
+        "pusher",
+        "target_object",
+        "pusher_goal_distance",
+    } <= set(info)
     assert env.render().shape == (32, 32, 3)
     env.close()
 
@@ -71,11 +82,17 @@ def test_observation_reward_and_info(env):
     env.reset(seed=3)
     obs, reward, terminated, truncated, info = env.step(np.array([0.5, -1.0], dtype=np.float32))
     np.testing.assert_allclose(obs[:2], env.pusher(), atol=1e-6)
-    np.testing.assert_allclose(obs[2:], [0.5 * MAX_SPEED, -MAX_SPEED], atol=0.02)  # velocity follows
+    np.testing.assert_allclose(obs[2:4], [0.5 * MAX_SPEED, -MAX_SPEED], atol=0.02)  # velocity follows
+    # The policy also sees both objects: every reward's policy gets the same state.
+    np.testing.assert_allclose(obs[4:], env.true_positions().ravel(), atol=1e-6)
     assert info["goal_distance"] == pytest.approx(
         float(np.linalg.norm(env.target_object() - env.goal)), abs=1e-6
     )
-    assert reward == -info["goal_distance"] and not terminated and not truncated
+    # The oracle: the target's distance plus the pusher's to where the goal image shows it, weighted.
+    pusher_gap = float(np.linalg.norm(env.pusher() - env.goal_pusher()))
+    assert info["pusher_goal_distance"] == pytest.approx(pusher_gap, abs=1e-6)
+    assert reward == pytest.approx(-(info["goal_distance"] + EFFECTOR_WEIGHT * pusher_gap), abs=1e-6)
+    assert not terminated and not truncated
     np.testing.assert_array_equal(env.true_positions(), np.stack([env.target_object(), env.distractor()]))
 
 
@@ -173,13 +190,40 @@ def test_tasks_are_fixed_and_goal_images_show_the_target_at_its_goal():
         np.testing.assert_allclose(env.pusher(), spec.pusher, atol=1e-6)
         np.testing.assert_allclose(env.true_positions(), [spec.target, spec.distractor], atol=1e-6)
         start, goal = env.render(), env.goal_image()
-        assert np.linalg.norm(np.subtract(spec.goal, spec.target)) > 0.1
+        assert np.linalg.norm(np.subtract(spec.goal, spec.target)) >= MIN_TASK_DISTANCE >= 0.08
         # The target left its start and appears at its goal; the distractor is in both images.
         assert not np.array_equal(_patch(start, env.target_object()), _patch(goal, env.target_object()))
         red, green, blue = _patch(goal, env.goal)
         assert red > green + 80 and red > blue + 80, f"task {task}: goal pixel {red, green, blue}"
         np.testing.assert_array_equal(_patch(start, env.distractor()), _patch(goal, env.distractor()))
-        assert np.linalg.norm(env.park_position() - env.goal) > 0.1
+        # The pusher is drawn beside the target, touching it from the side the push came from.
+        behind = env.goal_pusher()
+        red, green, blue = goal[_pixel(behind, 64)].astype(int)
+        assert green > red + 60 and green > blue + 60, f"task {task}: goal pusher {red, green, blue}"
+        assert np.linalg.norm(behind - env.goal) == pytest.approx(PUSHER_RADIUS + TARGET_RADIUS, abs=0.003)
+        assert float((behind - env.goal) @ (env.goal - env.target_object())) < 0
+    env.close()
+
+
+@pytest.mark.parametrize("task", range(NUM_TASKS))
+def test_goal_image_is_the_last_frame_of_a_demonstration(task):
+    """The scripted push reaches the goal; where it leaves the pusher is where the goal image shows it."""
+    env = PusherEnv(task=task, image_size=64)
+    env.reset(seed=0)
+    steps = push_demo(env, max_steps=60)
+    assert steps < 60 and env._info()["goal_distance"] < 0.005
+    assert np.linalg.norm(env.pusher() - env.goal_pusher()) < 0.01
+    assert env._info()["distractor_displacement"] < 0.005
+    env.close()
+
+
+def test_corner_goal_pose_is_an_option():
+    env = PusherEnv(task=0, image_size=48, goal_pose="corner")
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.goal_pusher(), env.park_position())
+    assert np.linalg.norm(env.park_position() - env.goal) > 0.1
+    with pytest.raises(ValueError, match="goal_pose"):
+        PusherEnv(goal_pose="side")  # type: ignore[arg-type]
     env.close()
 
 
@@ -195,9 +239,10 @@ def test_goal_image_matches_goal_layout_and_leaves_episode_alone():
     action = np.array([-0.5, 0.5], dtype=np.float32)
     np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
     env.reset(seed=7)
-    env.set_positions(pusher=env.park_position(), target=env.goal)
+    env.set_positions(pusher=env.goal_pusher(), target=env.goal)
     np.testing.assert_array_equal(env.render(), goal)
-    assert env.step(np.zeros(2, dtype=np.float32))[4]["goal_distance"] < 1e-6
+    _, reward, *_, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["goal_distance"] < 1e-6 and reward > -1e-3  # the goal state is the oracle's optimum
     env.close()
     twin.close()
 
@@ -246,3 +291,29 @@ def test_collect_round_trip(tmp_path: Path):
 def test_bad_constructor_args(kwargs, name):
     with pytest.raises(ValueError, match=name):
         PusherEnv(**kwargs)
+
+
+def test_dpn_experiment_runs_the_oracle_tuned_setup_per_env():
+    """`dpn experiment --env pusher|rope` defaults to the tasks and SAC settings tuned on the oracle;
+    reacher's stay ExperimentConfig's own, and flags still win."""
+    import tyro
+
+    from dpn.experiment_defaults import ENV_SAC, env_defaults
+    from dpn.experiment_plan import ExperimentConfig
+
+    def parse(*argv: str) -> ExperimentConfig:
+        return tyro.cli(ExperimentConfig, args=list(argv), default=env_defaults(argv))
+
+    assert parse() == parse("--env", "reacher") == ExperimentConfig()
+    pusher = parse("--env", "pusher")
+    assert (pusher.tasks, pusher.rl_steps, pusher.learning_starts) == (
+        ENV_SAC["pusher"].tasks,
+        ENV_SAC["pusher"].rl_steps,
+        ENV_SAC["pusher"].learning_starts,
+    )
+    assert all(
+        np.linalg.norm(np.subtract(TASKS[int(t)].goal, TASKS[int(t)].target)) >= 0.08
+        for t in pusher.tasks.split(",")
+    )
+    rope = parse("--env=rope", "--rl-steps", "7")
+    assert rope.tasks == ENV_SAC["rope"].tasks and rope.rl_steps == 7

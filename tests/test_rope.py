@@ -14,6 +14,7 @@ from sim.collect import collect_episode, main
 from sim.dataset import Dataset
 from sim.rope import (
     GRIPPER_RANGE,
+    MIN_TASK_DISTANCE,
     NUM_PEARLS,
     NUM_TASKS,
     PEARL_RADIUS,
@@ -49,7 +50,9 @@ def test_registered_and_made():
     env = gymnasium.make(sim.ROPE_ID, image_size=32)
     assert env.spec is not None and env.spec.max_episode_steps == 10
     obs, info = env.reset(seed=0)
-    assert obs.shape == (4,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
+    assert obs.shape == (4 + 2 * NUM_PEARLS,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
+    # The policy sees the gripper and every pearl: the same state whichever reward it learns from.
+    np.testing.assert_allclose(obs[4:], env.unwrapped.pearls().ravel(), atol=1e-6)
     assert {"goal_distance", "gripper", "pearls"} <= set(info)
     assert env.render().shape == (32, 32, 3)
     env.close()
@@ -72,7 +75,8 @@ def test_action_is_where_the_gripper_goes_and_reward_is_the_pearl_distance(env):
     start = env.gripper()
     obs, reward, terminated, truncated, info = env.step(np.array([0.5, -1.0], dtype=np.float32))
     np.testing.assert_allclose(env.gripper(), [0.5 * GRIPPER_RANGE, -GRIPPER_RANGE], atol=1e-6)
-    np.testing.assert_allclose(obs, [*env.gripper(), *((env.gripper() - start) / env.dt)], atol=1e-5)
+    np.testing.assert_allclose(obs[:4], [*env.gripper(), *((env.gripper() - start) / env.dt)], atol=1e-5)
+    np.testing.assert_allclose(obs[4:], env.pearls().ravel(), atol=1e-6)
     expected = np.linalg.norm(env.pearls() - env.goal, axis=1).mean()
     assert info["goal_distance"] == pytest.approx(float(expected), abs=1e-6)
     assert reward == -info["goal_distance"] and not terminated and not truncated
@@ -156,23 +160,47 @@ def test_rope_is_visible_with_distinguishable_ends(env):
         assert blue > red + 60 and blue > green + 40, f"seed {seed}: gripper {red, green, blue} is not blue"
 
 
-def test_tasks_are_the_four_shapes_and_goal_images_show_them():
-    assert TASK_NAMES == ("straight", "arc", "S", "displaced") and NUM_TASKS == 4
+def test_tasks_are_the_shapes_and_goal_images_show_them():
+    assert TASK_NAMES == ("straight", "arc", "S", "displaced", "swept up", "swept right") and NUM_TASKS == 6
     env = RopeEnv(task=0, image_size=64)
     for task in range(NUM_TASKS):
         env.task = task
         _, info = env.reset(seed=task)
         np.testing.assert_allclose(env.pearls(), TASKS[task].start, atol=1e-6)
-        np.testing.assert_allclose(env.goal, TASKS[task].goal, atol=1e-6)
-        assert info["goal_distance"] > 0.02
+        if TASKS[task].goal is not None:
+            np.testing.assert_allclose(env.goal, TASKS[task].goal, atol=1e-6)
+        assert info["goal_distance"] > (MIN_TASK_DISTANCE if task >= 3 else 0.02)
         start, goal = env.render(), env.goal_image()
         moved = np.linalg.norm(env.goal - env.pearls(), axis=1) > PEARL_RADIUS
         assert moved.sum() >= 2
         for pearl in np.flatnonzero(moved):  # where a pearl goes, the goal image differs from the start
             r, c = _pixel(env.goal[pearl], 64)
             assert np.any(start[r, c] != goal[r, c]), f"task {task}: pearl {pearl} not seen at its goal"
-        park = env.park_position()
-        assert np.linalg.norm(env.goal - park, axis=1).min() > 0.1
+        red, green, blue = goal[_pixel(env.goal_gripper(), 64)].astype(int)
+        assert blue > red + 60 and blue > green + 40, f"task {task}: goal gripper {red, green, blue}"
+        if not TASKS[task].demo:
+            np.testing.assert_array_equal(env.goal_gripper(), env.park_position())
+            assert np.linalg.norm(env.goal - env.park_position(), axis=1).min() > 0.1
+    env.close()
+
+
+@pytest.mark.parametrize("task", [4, 5])
+def test_demonstration_tasks_goal_is_the_demonstrations_last_frame(task):
+    """Playing the demonstration in the episode ends exactly in the goal state and the goal frame,
+    the gripper beside the rope where the last sweep left it."""
+    env = RopeEnv(task=task, image_size=64)
+    _, info = env.reset(seed=0)
+    assert info["goal_distance"] >= MIN_TASK_DISTANCE
+    assert len(TASKS[task].demo) <= 10  # fits an episode (the TimeLimit)
+    for point in TASKS[task].demo:
+        *_, info = env.step(_to_action(point))
+    assert info["goal_distance"] < 1e-6
+    np.testing.assert_allclose(env.gripper(), env.goal_gripper(), atol=1e-6)
+    np.testing.assert_array_equal(env.render(), env.goal_image())
+    gap = np.linalg.norm(env.goal - env.gripper(), axis=1).min()
+    assert PEARL_RADIUS < gap < 0.1  # beside the rope, not in a corner
+    links = np.linalg.norm(np.diff(env.goal, axis=0), axis=1)
+    assert links.max() < SPACING + 0.001  # a reachable, physical goal shape
     env.close()
 
 
