@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from clients.results import GoalInfo, ModelInfo
+from clients.results import UNNAMED_TRANSFORM, GoalInfo, ModelInfo
 from clients.wrappers import FrameInInfo
 
 # Every env takes a `task` (None: random per reset), renders frames and has `goal_image()` and
@@ -77,8 +77,8 @@ def register_goal(client: GoalWriter, name: str, task: int, image_size: int) -> 
     return goal_id
 
 
-def model_image_size(client: ModelReader, model: str | None, version: int | None) -> int:
-    """The image side a model version takes (from its manifest), to render frames at that size."""
+def model_manifest(client: ModelReader, model: str | None, version: int | None) -> dict[str, Any]:
+    """The manifest of a model version (the active one if `version` is None); ValueError if none is loaded."""
     info = client.model_info(model)
     wanted = version or info.active
     row = info.version(wanted) if wanted is not None else None
@@ -87,13 +87,14 @@ def model_image_size(client: ModelReader, model: str | None, version: int | None
             f"model {info.name!r} has no loaded version {wanted}; loaded: "
             f"{[v.version for v in info.versions if v.loaded]}"
         )
-    return int(row.manifest["input"]["image_size"])
+    return row.manifest
+
+
+def model_image_size(client: ModelReader, model: str | None, version: int | None) -> int:
+    """The image side a model version takes (from its manifest), to render frames at that size."""
+    return int(model_manifest(client, model, version)["input"]["image_size"])
 
 
 def served_transform(client: ModelReader, model: str | None, version: int | None) -> str:
     """The reward transform a model version serves by default (its manifest's; "paper" before the field)."""
-    info = client.model_info(model)
-    wanted = version or info.active
-    row = info.version(wanted) if wanted is not None else None
-    manifest = row.manifest if row is not None else None
-    return str((manifest or {}).get("reward_transform", "paper"))
+    return str(model_manifest(client, model, version).get("reward_transform", UNNAMED_TRANSFORM))
