@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv demo test lint type format bench clean
+.PHONY: venv demo test test-compose lint type format bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,7 +21,13 @@ demo: venv
 	$(BIN)/dpn demo
 
 test: venv
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not compose"
+
+# The docker-compose stack in containers (tests/compose): starts a Docker daemon first where none
+# answers, builds the image offline (deploy/build.sh --offline), about ten minutes.
+test-compose: venv
+	-deploy/dockerd.sh
+	$(BIN)/python -m pytest -q -s -m compose tests/compose
 
 lint: venv
 	$(BIN)/ruff check .

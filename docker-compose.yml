@@ -6,16 +6,18 @@
 #   docker compose up -d serve                           # router + trainer (first run: minutes) + service
 #   DPN_SIM_WORKERS=8 docker compose up --scale sim-worker=8 rl
 #
-# Variables (shell or .env): DPN_EPISODES, DPN_TRAIN_STEPS, DPN_RETRAIN, DPN_TASK, DPN_RL_STEPS,
-# DPN_SIM_WORKERS, DPN_ADMIN_TOKEN, DPN_HTTP_BIND, DPN_ROUTER_BIND. tests/deploy/test_compose.py
-# checks this file against the real commands.
+# Variables (shell or .env): DPN_EPISODES, DPN_IMAGE_SIZE, DPN_PRESET, DPN_TRAIN_STEPS, DPN_RETRAIN,
+# DPN_TASK, DPN_RL_STEPS, DPN_SIM_WORKERS, DPN_ADMIN_TOKEN, DPN_HTTP_BIND, DPN_ROUTER_BIND, and for
+# other layouts DPN_IMAGE, DPN_HTTP_HOST, DPN_HTTP_PORT, DPN_ZENOH_ROUTER (deploy/compose.loopback.yml
+# sets them). tests/deploy/test_compose.py checks this file against the real commands;
+# tests/compose/ runs it (`make test-compose`).
 
 x-dpn: &dpn
-  image: dpn-reward:latest
+  image: ${DPN_IMAGE:-dpn-reward:latest}
   build:
     context: .
     args:
-      # CUDA: see deploy/compose.gpu.yml.
+      # CUDA: see deploy/compose.gpu.yml. No registry: deploy/build.sh --offline (docs/deploy.md).
       BASE_IMAGE: python:3.11-slim-bookworm
   init: true # tini as PID 1: SIGTERM reaches dpn, and zombies are reaped
 
@@ -42,9 +44,9 @@ services:
           exit 0
         fi
         if [ ! -f /data/reacher/dataset.json ]; then
-          dpn collect --env reacher --episodes ${DPN_EPISODES:-3000} --size 64 --workers 2 --out /data/reacher --overwrite
+          dpn collect --env reacher --episodes ${DPN_EPISODES:-3000} --size ${DPN_IMAGE_SIZE:-64} --workers 2 --out /data/reacher --overwrite
         fi
-        exec dpn train --data /data/reacher --method dpn --preset cpu --steps ${DPN_TRAIN_STEPS:-10000} --threads 2 --device auto --repo /models --name reacher --out /runs/train-reacher
+        exec dpn train --data /data/reacher --method dpn --preset ${DPN_PRESET:-cpu} --steps ${DPN_TRAIN_STEPS:-10000} --threads 2 --device auto --repo /models --name reacher --out /runs/train-reacher
     volumes:
       - data:/data
       - models:/models
@@ -61,9 +63,9 @@ services:
       - --model
       - reacher
       - --host
-      - 0.0.0.0
+      - ${DPN_HTTP_HOST:-0.0.0.0}
       - --port
-      - "8000"
+      - "${DPN_HTTP_PORT:-8000}"
       - --goals-db
       - /state/goals.sqlite
       - --poll-interval-s
@@ -71,7 +73,7 @@ services:
       - --zenoh-mode
       - peer
       - --zenoh-connect
-      - tcp/router:7447
+      - ${DPN_ZENOH_ROUTER:-tcp/router:7447}
       - --no-zenoh-scouting
       - --torch-threads
       - "2"
@@ -82,14 +84,14 @@ services:
       - models:/models:ro
       - state:/state
     ports:
-      - "${DPN_HTTP_BIND:-127.0.0.1}:8000:8000"
+      - "${DPN_HTTP_BIND:-127.0.0.1}:${DPN_HTTP_PORT:-8000}:${DPN_HTTP_PORT:-8000}"
     healthcheck:
       # /readyz is 200 once a version is loaded, verified and warmed up (503 before).
       test:
         - CMD
         - python
         - -c
-        - "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3).status != 200)"
+        - "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:${DPN_HTTP_PORT:-8000}/readyz', timeout=3).status != 200)"
       interval: 5s
       timeout: 5s
       retries: 12
@@ -108,7 +110,7 @@ services:
     command:
       - sh
       - -ec
-      - exec dpn sim-worker --env reacher --task ${DPN_TASK:-0} --n-envs 4 --reward zenoh --model reacher --key "dpn/sim/$$(hostname)" --zenoh-connect tcp/router:7447 --no-zenoh-scouting
+      - exec dpn sim-worker --env reacher --task ${DPN_TASK:-0} --n-envs 4 --reward zenoh --model reacher --key "dpn/sim/$$(hostname)" --zenoh-connect ${DPN_ZENOH_ROUTER:-tcp/router:7447} --no-zenoh-scouting
     depends_on:
       router:
         condition: service_started
@@ -122,8 +124,8 @@ services:
       - sh
       - -ec
       - |
-        keys=$$(python deploy/find_workers.py --connect tcp/router:7447 --prefix dpn/sim --expect ${DPN_SIM_WORKERS:-2} --wait-s 300)
-        exec dpn rl --env reacher --task ${DPN_TASK:-0} --reward zenoh --model reacher --workers zenoh --worker-keys $$keys --zenoh-connect tcp/router:7447 --steps ${DPN_RL_STEPS:-20000} --torch-threads 1 --out /runs/rl-reacher
+        keys=$$(python deploy/find_workers.py --connect ${DPN_ZENOH_ROUTER:-tcp/router:7447} --prefix dpn/sim --expect ${DPN_SIM_WORKERS:-2} --wait-s 300)
+        exec dpn rl --env reacher --task ${DPN_TASK:-0} --reward zenoh --model reacher --workers zenoh --worker-keys $$keys --zenoh-connect ${DPN_ZENOH_ROUTER:-tcp/router:7447} --steps ${DPN_RL_STEPS:-20000} --torch-threads 1 --out /runs/rl-reacher
     volumes:
       - runs:/runs
     depends_on:

@@ -6,4 +6,5 @@ COMMANDS = {
         "dpn.experiment",
         "collect, train every method, serve them, run SAC on served rewards, report true distances",
     ),
+    "zenoh-router": ("dpn.zenoh_router", "a Zenoh router for tests and offline installs (no zenoh image)"),
 }
