@@ -10,6 +10,10 @@ evaluation to `result.json`.
 `--reward-transform`: by default SAC trains on the reward as the model serves it (-distance for
 models exported today; docs/service.md, "The served reward"); `paper` (-exp(Huber distance)) or
 `neg-distance` asks the service for that one instead. The oracle ignores it.
+
+`--env gym:<id>`: any registered gymnasium env, built as `dpn collect` built it (`--env-kwargs`,
+`--import`, `--camera`); the policy sees its own observation, the goal is `--goal-image`, and
+progress is judged by the user's `--goal-distance` function, since such an env knows no goal.
 """
 
 from __future__ import annotations
@@ -22,13 +26,24 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+import tyro
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv
 
-from clients.envs import make_vec_env, model_image_size, register_goal, served_transform
+from clients.envs import (
+    GYM_PREFIX,
+    GymOptions,
+    check_gym_flags,
+    make_vec_env,
+    model_image_size,
+    register_goal,
+    register_goal_image,
+    served_transform,
+    set_gym_options,
+)
 from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.results import ClientError
@@ -46,9 +61,19 @@ class Config:
     """Train SB3 SAC with rewards from the DPN reward service and log the true goal distance."""
 
     env: str = "reacher"
-    """Environment: reacher, pusher or rope (see clients.envs.ENVS)."""
+    """Environment: reacher, pusher, rope (see clients.envs.ENVS), or gym:<id> (any registered gymnasium env)."""
     task: int = 0
-    """Fixed task (target) index; its goal image is registered on the service."""
+    """Fixed task (target) index; its goal image is registered on the service (unless --goal-image)."""
+    goal_image: Path | None = None
+    """Goal image file (PNG, JPEG) to reward against instead of the task's; required for gym:<id>."""
+    env_kwargs: str = "{}"
+    """gym:<id> only: constructor arguments as a JSON object (those the dataset was collected with)."""
+    imports: Annotated[tuple[str, ...], tyro.conf.arg(name="import")] = ()
+    """gym:<id> only: modules to import first (ones that register the env)."""
+    camera: str | None = None
+    """gym:<id> only: the renderer's camera, by name or integer id (as collected)."""
+    goal_distance: str | None = None
+    """gym:<id> only, required: module:function of the unwrapped env -> true distance to the goal (m)."""
     reward: str = "http://127.0.0.1:8000"
     """Reward source: the service's URL, 'zenoh' (its queryables, see --zenoh-connect), or 'env' (oracle)."""
     model: str | None = None
@@ -143,7 +168,10 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
     if oracle:
         return EnvRewardVecEnv(make_vec_env(config.env, config.task, 64, config.n_envs, render=False)), None
     size = model_image_size(client, config.model, pinned)
-    goal_id = register_goal(client, config.env, config.task, size)
+    if config.goal_image is not None:
+        goal_id = register_goal_image(client, config.goal_image, size)
+    else:
+        goal_id = register_goal(client, config.env, config.task, size)
     wrapper = ServiceRewardVecEnv(
         make_vec_env(config.env, config.task, size, config.n_envs),
         client,
@@ -192,8 +220,10 @@ def check_config(config: Config) -> None:
     """Bad settings as one ValueError naming the flag (before anything starts)."""
     from clients.envs import ENVS
 
-    if config.env not in ENVS and config.env not in ENVS.values():
-        raise ValueError(f"--env: {config.env!r} is unknown; use one of {', '.join(ENVS)}")
+    gym_env = config.env.startswith(GYM_PREFIX)
+    if not gym_env and config.env not in ENVS and config.env not in ENVS.values():
+        raise ValueError(f"--env: {config.env[:200]!r} is unknown; use one of {', '.join(ENVS)} or gym:<id>")
+    check_gym_flags(config, gym_env)
     for flag, value, low in (
         ("--steps", config.steps, 1),
         ("--n-envs", config.n_envs, 1),
@@ -222,6 +252,13 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
     import torch
 
     check_config(config)
+    if config.env.startswith(GYM_PREFIX):
+        from sim.gym_env import parse_env_kwargs
+
+        options = GymOptions(
+            parse_env_kwargs(config.env_kwargs), config.imports, config.camera, config.goal_distance
+        )
+        set_gym_options(config.env, options)
 
     torch.set_num_threads(config.torch_threads)
     config.out.mkdir(parents=True, exist_ok=True)
@@ -321,8 +358,6 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
 
 
 def main(argv: list[str]) -> int:
-    import tyro
-
     config = tyro.cli(Config, args=argv, prog="dpn rl")
     try:
         check_config(config)

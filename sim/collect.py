@@ -6,6 +6,10 @@ actions, keeping the T+1 frames around them. Uniform actions are each env's rand
 paper's appendix: random torques (reacher), random end-effector velocities (pusher), a random gripper
 position at each step (rope: the action is where the gripper goes). Episode i is generated from
 `SeedSequence([seed, i])` alone, so a dataset is the same whatever the number of workers.
+
+`--env gym:<id>` collects from any registered gymnasium env instead, through `sim.gym_env.GymSource`
+(uniform actions over its Box action space, stored scaled to [-1, 1]; its observation as the state;
+true points only from a `--true-pos` function of the user's).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import gymnasium
 import numpy as np
@@ -27,6 +31,9 @@ from tqdm import tqdm
 
 import sim  # registers the envs
 from sim.dataset import MANIFEST, DatasetError, DatasetWriter, ShardInfo, write_shard
+from sim.gym_env import MAX_ATTEMPTS, PREFIX, EpisodeEnded, GymSource, GymSpec, parse_env_kwargs
+
+SEEDING = "episode i: SeedSequence([seed, i]).spawn(2) -> (reset seed, action generator)"
 
 # Name on the command line -> (gymnasium id, constructor kwargs that collection always passes).
 # task=None: a new random layout every episode.
@@ -52,6 +59,9 @@ DEFAULTS: dict[str, EnvDefaults] = {
         20000, 10, "uniform random gripper positions: the gripper goes to a new random position each step"
     ),
 }
+GYM_DEFAULTS = EnvDefaults(
+    1000, 15, "uniform random actions over the env's Box action space, stored scaled to [-1, 1]"
+)
 
 
 @dataclass
@@ -59,13 +69,21 @@ class CollectConfig:
     """Collect random-interaction episodes into a dataset folder."""
 
     env: str = "reacher"
-    """environment to collect from (one of: reacher, pusher, rope)"""
+    """environment to collect from: reacher, pusher, rope, or gym:<id> for any registered gymnasium env"""
     episodes: int | None = None
-    """number of episodes; None: the paper's for the env (reacher 30000, pusher 3000, rope 20000)"""
+    """number of episodes; None: the paper's for the env (reacher 30000, pusher 3000, rope 20000; gym 1000)"""
     length: int | None = None
-    """random actions per episode, T (T+1 frames); None: the env's (reacher 10, pusher 15, rope 10)"""
+    """random actions per episode, T (T+1 frames); None: the env's (reacher 10, pusher 15, rope 10; gym 15)"""
     size: int = 64
     """side of the square frames, in pixels (16..128)"""
+    env_kwargs: str = "{}"
+    """gym:<id> only: constructor arguments as a JSON object, e.g. '{"frame_skip": 5}'"""
+    imports: Annotated[tuple[str, ...], tyro.conf.arg(name="import")] = ()
+    """gym:<id> only: modules to import first (ones that register the env)"""
+    camera: str | None = None
+    """gym:<id> only: the renderer's camera, by name or integer id (MuJoCo envs)"""
+    true_pos: str | None = None
+    """gym:<id> only: module:function of the unwrapped env returning {name: 2-D or 3-D point}, for eval"""
     seed: int = 0
     """base seed; episode i depends only on (seed, i)"""
     workers: int = 1
@@ -84,6 +102,7 @@ class _ShardJob:
 
     env_id: str
     env_kwargs: tuple[tuple[str, Any], ...]
+    gym: GymSpec | None
     seed: int
     length: int
     start: int
@@ -92,14 +111,18 @@ class _ShardJob:
     staging: Path
 
 
-_ENV_CACHE: dict[tuple[str, tuple[tuple[str, Any], ...]], Any] = {}
+_ENV_CACHE: dict[tuple[str, tuple[tuple[str, Any], ...], GymSpec | None], Any] = {}
 
 
-def _env(env_id: str, env_kwargs: tuple[tuple[str, Any], ...]) -> Any:
+def _env(env_id: str, env_kwargs: tuple[tuple[str, Any], ...], gym: GymSpec | None = None) -> Any:
     """One env per process and configuration: building it (and its GL context) is the slow part."""
-    key = (env_id, env_kwargs)
+    key = (env_id, env_kwargs, gym)
     if key not in _ENV_CACHE:
-        _ENV_CACHE[key] = gymnasium.make(env_id, disable_env_checker=True, **dict(env_kwargs)).unwrapped
+        _ENV_CACHE[key] = (
+            GymSource(gym)
+            if gym is not None
+            else gymnasium.make(env_id, disable_env_checker=True, **dict(env_kwargs)).unwrapped
+        )
     return _ENV_CACHE[key]
 
 
@@ -108,15 +131,32 @@ def _close_envs() -> None:
         _ENV_CACHE.popitem()[1].close()
 
 
-def episode_rngs(seed: int, index: int) -> tuple[int, np.random.Generator]:
-    """(reset seed, action generator) of episode `index`: derived from (seed, index) only."""
-    env_seq, action_seq = np.random.SeedSequence([seed, index]).spawn(2)
+def episode_rngs(seed: int, index: int, attempt: int = 0) -> tuple[int, np.random.Generator]:
+    """(reset seed, action generator) of episode `index`: derived from (seed, index) only.
+
+    `attempt` > 0 redraws an episode that a gym env ended early, still reproducibly."""
+    entropy = [seed, index] if attempt == 0 else [seed, index, attempt]
+    env_seq, action_seq = np.random.SeedSequence(entropy).spawn(2)
     return int(env_seq.generate_state(1)[0]), np.random.default_rng(action_seq)
 
 
 def collect_episode(env: Any, seed: int, index: int, length: int) -> dict[str, np.ndarray]:
-    """One episode of uniformly random actions: T actions and the T+1 frames, states and positions."""
-    reset_seed, rng = episode_rngs(seed, index)
+    """One episode of uniformly random actions: T actions and the T+1 frames, states and positions.
+
+    Our envs never end an episode early; a gym env that does (EpisodeEnded) gets the episode redrawn
+    from the next attempt's seed, since a dataset's episodes all have T actions."""
+    for attempt in range(MAX_ATTEMPTS):
+        try:
+            return _episode(env, *episode_rngs(seed, index, attempt), length)
+        except EpisodeEnded:
+            continue
+    raise ValueError(
+        f"--length {length}: the env ended {MAX_ATTEMPTS} random episodes (index {index}) before "
+        "their last action; collect shorter episodes"
+    )
+
+
+def _episode(env: Any, reset_seed: int, rng: np.random.Generator, length: int) -> dict[str, np.ndarray]:
     env.reset(seed=reset_seed)
     space = env.action_space
     actions = rng.uniform(space.low, space.high, size=(length, *space.shape)).astype(np.float32)
@@ -126,17 +166,19 @@ def collect_episode(env: Any, seed: int, index: int, length: int) -> dict[str, n
         frames.append(env.render())
         states.append(env.state())
         true_pos.append(env.true_positions())
-    return {
+    episode = {
         "images": np.stack(frames),
         "actions": actions,
         "states": np.stack(states).astype(np.float32),
-        "true_pos": np.stack(true_pos).astype(np.float32),
         **{name: np.asarray(value, dtype=np.float32) for name, value in env.episode_extras().items()},
     }
+    if true_pos[0] is not None:  # a gym env without --true-pos has none
+        episode["true_pos"] = np.stack(true_pos).astype(np.float32)
+    return episode
 
 
 def _collect_shard(job: _ShardJob, progress: Callable[[int], None] | None = None) -> ShardInfo:
-    env = _env(job.env_id, job.env_kwargs)
+    env = _env(job.env_id, job.env_kwargs, job.gym)
     episodes = []
     for index in range(job.start, job.stop):
         episodes.append(collect_episode(env, job.seed, index, job.length))
@@ -148,14 +190,32 @@ def _collect_shard(job: _ShardJob, progress: Callable[[int], None] | None = None
 
 def _resolve(cfg: CollectConfig) -> CollectConfig:
     """`cfg` with the env's defaults filled in; an unknown --env is an error naming the choices."""
-    if cfg.env not in ENVS:
-        raise ValueError(f"--env must be one of {sorted(ENVS)}, got {cfg.env!r}")
-    defaults = DEFAULTS[cfg.env]
+    gym_id = cfg.env.removeprefix(PREFIX) if cfg.env.startswith(PREFIX) else None
+    if gym_id is None and cfg.env not in ENVS:
+        raise ValueError(f"--env must be one of {sorted(ENVS)} or gym:<id>, got {cfg.env[:200]!r}")
+    if gym_id == "":
+        raise ValueError("--env gym:<id>: give the gymnasium id, e.g. gym:Pusher-v5")
+    if gym_id is None:
+        given = [
+            flag
+            for flag, value in (
+                ("--env-kwargs", cfg.env_kwargs not in ("", "{}")),
+                ("--import", bool(cfg.imports)),
+                ("--camera", cfg.camera is not None),
+                ("--true-pos", cfg.true_pos is not None),
+            )
+            if value
+        ]
+        if given:
+            raise ValueError(f"{given[0]}: only for --env gym:<id> (the {cfg.env} env has its own)")
+    defaults = DEFAULTS[cfg.env] if gym_id is None else GYM_DEFAULTS
+    folder = cfg.env if gym_id is None else "gym-" + gym_id.replace("/", "-")
     return dataclasses.replace(
         cfg,
         episodes=defaults.episodes if cfg.episodes is None else cfg.episodes,
         length=defaults.length if cfg.length is None else cfg.length,
-        out=Path("data") / cfg.env if cfg.out is None else cfg.out,
+        out=Path("data") / folder if cfg.out is None else cfg.out,
+        env_kwargs=cfg.env_kwargs if gym_id is None else parse_env_kwargs(cfg.env_kwargs),
     )
 
 
@@ -184,34 +244,28 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     _validate(cfg)
     assert cfg.episodes is not None and cfg.length is not None and cfg.out is not None  # _resolve
     started = time.perf_counter()
-    env_id, fixed_kwargs = ENVS[cfg.env]
-    env_kwargs = {**fixed_kwargs, "image_size": cfg.size}
-    probe: Any = gymnasium.make(env_id, disable_env_checker=True, **env_kwargs).unwrapped  # never renders
-    meta: dict[str, Any] = {
-        "env": cfg.env,  # the --env name
-        "env_id": env_id,  # gymnasium.make(meta["env_id"], **meta["env_kwargs"]) rebuilds the env
-        "env_kwargs": env_kwargs,
-        "episodes": cfg.episodes,
-        "length": cfg.length,
-        "image_size": cfg.size,
-        "action_dim": int(probe.action_space.shape[0]),
-        "state_dim": int(probe.state().shape[0]),
-        "true_pos_names": list(probe.TRUE_POS_NAMES),
-        "dt": float(probe.dt),
-        "seed": cfg.seed,
-        "shard_episodes": cfg.shard_episodes,
-        "policy": DEFAULTS[cfg.env].policy,
-        "seeding": "episode i: SeedSequence([seed, i]).spawn(2) -> (reset seed, action generator)",
-    }
-    probe.close()
-
-    frozen_kwargs = tuple(sorted(env_kwargs.items()))
+    if cfg.env.startswith(PREFIX):
+        gym = GymSpec(
+            cfg.env.removeprefix(PREFIX),
+            cfg.env_kwargs,
+            tuple(cfg.imports),
+            cfg.size,
+            cfg.camera,
+            cfg.true_pos,
+        )
+        meta, env_id, env_kwargs = _gym_meta(cfg, gym)
+    else:
+        gym = None
+        meta, env_id, env_kwargs = _own_meta(cfg)
+    # A gym env is rebuilt from its GymSpec; its kwargs (JSON, maybe nested) need not be hashable here.
+    frozen_kwargs = () if gym is not None else tuple(sorted(env_kwargs.items()))
     bounds = range(0, cfg.episodes, cfg.shard_episodes)
     with DatasetWriter(cfg.out.resolve(), overwrite=cfg.overwrite) as writer:
         jobs = [
             _ShardJob(
                 env_id,
                 frozen_kwargs,
+                gym,
                 cfg.seed,
                 cfg.length,
                 start,
@@ -253,6 +307,52 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         "bytes": size_bytes,
         "seconds": time.perf_counter() - started,
     }
+
+
+def _own_meta(cfg: CollectConfig) -> tuple[dict[str, Any], str, dict[str, Any]]:
+    env_id, fixed_kwargs = ENVS[cfg.env]
+    env_kwargs = {**fixed_kwargs, "image_size": cfg.size}
+    probe: Any = gymnasium.make(env_id, disable_env_checker=True, **env_kwargs).unwrapped  # never renders
+    meta: dict[str, Any] = {
+        "env": cfg.env,  # the --env name
+        "env_id": env_id,  # gymnasium.make(meta["env_id"], **meta["env_kwargs"]) rebuilds the env
+        "env_kwargs": env_kwargs,
+        "episodes": cfg.episodes,
+        "length": cfg.length,
+        "image_size": cfg.size,
+        "action_dim": int(probe.action_space.shape[0]),
+        "state_dim": int(probe.state().shape[0]),
+        "true_pos_names": list(probe.TRUE_POS_NAMES),
+        "dt": float(probe.dt),
+        "seed": cfg.seed,
+        "shard_episodes": cfg.shard_episodes,
+        "policy": DEFAULTS[cfg.env].policy,
+        "seeding": SEEDING,
+    }
+    probe.close()
+    return meta, env_id, env_kwargs
+
+
+def _gym_meta(cfg: CollectConfig, gym: GymSpec) -> tuple[dict[str, Any], str, dict[str, Any]]:
+    probe = GymSource(gym)  # renders one frame: the manifest says whether frames are resized
+    try:
+        fields = probe.manifest_fields()
+    finally:
+        probe.close()
+    meta = {
+        "env": cfg.env,
+        "env_id": gym.env_id,  # gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs) rebuilds it
+        **fields,
+        "episodes": cfg.episodes,
+        "length": cfg.length,
+        "image_size": cfg.size,
+        "seed": cfg.seed,
+        "shard_episodes": cfg.shard_episodes,
+        "policy": GYM_DEFAULTS.policy,
+        "seeding": SEEDING
+        + "; an episode the env ends early is redrawn from SeedSequence([seed, i, attempt])",
+    }
+    return meta, gym.env_id, fields["env_kwargs"]
 
 
 def _human_bytes(n: float) -> str:

@@ -4,7 +4,7 @@ Layout of a dataset folder (readable with numpy alone, see docs/data.md)::
 
     dataset.json          manifest: env, sampling parameters, counts, seed, per-shard sha256
     shard-00000.npz       images uint8 [E,T+1,S,S,3], actions float32 [E,T,A],
-    shard-00001.npz       states float32 [E,T+1,D], true_pos float32 [E,T+1,K,2], extras [E,...]
+    shard-00001.npz       states float32 [E,T+1,D], true_pos float32 [E,T+1,K,2|3] (optional), extras [E,...]
 
 Writes go to a staging folder beside `out` and are swapped in only when complete, so a crash or a
 refused `--out` never loses a dataset that was already there.
@@ -28,7 +28,10 @@ import numpy as np
 
 FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
-REQUIRED_ARRAYS = {"images": "uint8", "actions": "float32", "states": "float32", "true_pos": "float32"}
+REQUIRED_ARRAYS = {"images": "uint8", "actions": "float32", "states": "float32"}
+# Evaluation needs true positions; training does not, so a dataset without them (a gym env without
+# --true-pos, imported episodes without true_pos files) is still a dataset.
+OPTIONAL_ARRAYS = {"true_pos": "float32"}
 
 
 class DatasetError(Exception):
@@ -54,8 +57,8 @@ def _check_arrays(arrays: Mapping[str, np.ndarray]) -> int:
     missing = sorted(set(REQUIRED_ARRAYS) - set(arrays))
     if missing:
         raise ValueError(f"shard arrays lack {missing}")
-    for name, dtype in REQUIRED_ARRAYS.items():
-        if arrays[name].dtype != np.dtype(dtype):
+    for name, dtype in {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}.items():
+        if name in arrays and arrays[name].dtype != np.dtype(dtype):
             raise ValueError(f"shard array {name!r} must be {dtype}, got {arrays[name].dtype}")
     counts = {name: int(a.shape[0]) for name, a in arrays.items()}
     if len(set(counts.values())) != 1:
@@ -142,8 +145,8 @@ class Segment(NamedTuple):
     obs_end: np.ndarray  # uint8 [B,S,S,3]
     state_start: np.ndarray  # float32 [B,D]
     state_end: np.ndarray  # float32 [B,D]
-    true_start: np.ndarray  # float32 [B,K,2]
-    true_end: np.ndarray  # float32 [B,K,2]
+    true_start: np.ndarray  # float32 [B,K,2|3]; K = 0 in a dataset without true_pos
+    true_end: np.ndarray  # float32 [B,K,2|3]
 
 
 class Dataset:
@@ -253,12 +256,13 @@ class SegmentSampler:
         """The windows starting at step `t` of episodes `ep` (dataset indices)."""
         e, h = self.episodes, self.horizon
         steps = t[:, None] + np.arange(h)[None, :]
+        true_pos = e["true_pos"] if "true_pos" in e else np.zeros((*e["states"].shape[:2], 0, 2), np.float32)
         return Segment(
             obs_start=e["images"][ep, t],
             actions=e["actions"][ep[:, None], steps],
             obs_end=e["images"][ep, t + h],
             state_start=e["states"][ep, t],
             state_end=e["states"][ep, t + h],
-            true_start=e["true_pos"][ep, t],
-            true_end=e["true_pos"][ep, t + h],
+            true_start=true_pos[ep, t],
+            true_end=true_pos[ep, t + h],
         )

@@ -3,7 +3,8 @@
 On the held-out episodes of a dataset, for every model (loaded from the model repository with
 `metric.checkpoint.load_version` alone) and an untrained control encoder, this measures the
 Spearman rank correlation between the metric distance `metric.reward.distance` and the true
-distance (Euclidean between the dataset's `true_pos` points, averaged over points):
+distance (Euclidean between the dataset's `true_pos` points, averaged over points; points are 2-D or
+3-D, in 3-D the distance is the 3-D Euclidean one):
 
     pairs   random pairs of held-out frames
     goals   every held-out frame to each of a few fixed goal frames (mean of per-goal correlations)
@@ -176,6 +177,12 @@ def select_true_pos(
     episodes: dict[str, np.ndarray], manifest: dict[str, Any], names: str
 ) -> tuple[dict[str, np.ndarray], list[str]]:
     """The episodes with `true_pos` cut to the named points (`--true-pos`), and the names kept."""
+    if "true_pos" not in episodes:
+        raise EvalError(
+            f"--data: the dataset ({manifest.get('env', 'unknown env')}) has no true_pos, and eval-metric "
+            "ranks against true positions: collect it with --true-pos module:function (gym envs) or "
+            "import episodes with true_pos files (docs/data.md); training does not need them"
+        )
     available = list(
         manifest.get("true_pos_names") or [f"point{i}" for i in range(episodes["true_pos"].shape[2])]
     )

@@ -206,6 +206,8 @@ def train_rank(config: TrainConfig, log: Any = print, rank: Rank = SINGLE) -> Ma
     config = dataclasses.replace(config, encoder=dataclasses.replace(config.encoder, image_size=size))
     length, action_dim = episodes["actions"].shape[1:]
     if config.join_state:
+        if episodes["states"].shape[-1] == 0:  # imported episodes without states.npy
+            raise UsageError("--join-state: the dataset records no states; train it with --no-join-state")
         config = dataclasses.replace(config, state_dim=int(episodes["states"].shape[-1]))
     if config.horizon > length:
         raise UsageError(f"--horizon: must be <= the episode length {length}, got {config.horizon}")
