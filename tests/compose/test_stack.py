@@ -88,7 +88,9 @@ def test_the_trainer_exports_a_version_into_the_models_volume(stack: Stack) -> N
 
 def test_serve_answers_from_the_container_and_keeps_goals_over_a_restart(stack: Stack) -> None:
     url = stack.urls[0]
-    assert stack.health("serve") == "healthy"  # the compose health check itself, run inside the container
+    # The compose health check itself, run inside the container: "starting" until its first pass,
+    # which may come a few seconds after /readyz first answers 200.
+    wait_until(lambda: stack.health("serve") == "healthy", "serve's health check to pass", timeout=120)
     answered = reward(url)
     assert answered.status_code == 200, answered.text
     assert answered.json()["version"] == 1 and len(answered.json()["rewards"]) == 3
