@@ -20,7 +20,10 @@ venv: $(STAMP)
 demo: venv
 	$(BIN)/dpn demo
 
+# tests/ui drive a headless Chromium: deploy/browser.sh installs Debian's where it is missing (root and
+# apt); where it cannot, those tests skip and name why.
 test: venv
+	-deploy/browser.sh
 	$(BIN)/python -m pytest -q -m "not compose"
 
 # The docker-compose stack in containers (tests/compose): starts a Docker daemon first where none
@@ -42,7 +45,7 @@ format: venv
 	$(BIN)/ruff check --fix .
 
 bench: venv
-	$(BIN)/python bench/sim.py
+	$(BIN)/python bench/sim_speed.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

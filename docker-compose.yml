@@ -80,6 +80,9 @@ services:
     environment:
       # Read from the environment only (never argv); unset: admin calls (activate) are refused.
       DPN_ADMIN_TOKEN: ${DPN_ADMIN_TOKEN:-}
+      # The HTTP port is published on loopback only, and the sim workers write their goals without the
+      # token: goal writes stay open unless asked (the service would close them on its 0.0.0.0 bind).
+      DPN_ADMIN_GOAL_WRITES: ${DPN_ADMIN_GOAL_WRITES:-false}
     volumes:
       - models:/models:ro
       - state:/state

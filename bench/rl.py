@@ -45,6 +45,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from clients.envs import goal_image, make_vec_env, register_goal
 from clients.http_client import RewardClient
+from clients.sac_options import SacSchedule
 from clients.wrappers import IMAGE_KEY, ServiceRewardVecEnv
 from metric.checkpoint import load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
@@ -54,14 +55,12 @@ from metric.reward import distance, reward_from_distance
 ROOT = Path(__file__).resolve().parent.parent
 MODEL = "bench"
 
-# Run as a script, bench/ is first on sys.path and bench/sim.py would shadow the sim package, which
-# clients.envs imports when it makes the first env (nothing imported above imports it).
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
 
-
-@dataclass
-class Config:
+@dataclass(frozen=True)
+class Config(SacSchedule):
     """Benchmark SAC env steps/s with rewards from the service (HTTP, Zenoh) against in-process rewards."""
+
+    # train_freq and gradient_steps: SacSchedule's (SB3's defaults); learning_starts: this benchmark's.
 
     env: str = "reacher"
     """Environment."""
@@ -73,14 +72,14 @@ class Config:
     """Envs per VecEnv: frames per reward request."""
     steps: int = 2000
     """Env steps per run (summed over envs)."""
-    learning_starts: int = 800
-    """Env steps of random collection before SAC's updates begin (timed as its own phase)."""
     repeats: int = 3
     """Runs per row, interleaved across rows (the median is reported)."""
     threads: int = 1
     """torch threads, in this process and the server."""
     seed: int = 0
     """Seed of SAC and the envs (the same for every row)."""
+    learning_starts: int = 800
+    """Env steps of random collection before SAC's updates begin (timed as its own phase)."""
     out: Path = Path("bench/results/rl.json")
     """Where the JSON results go."""
 
@@ -114,7 +113,8 @@ class LocalRewardVecEnv(VecEnvWrapper):
             self.manifest.huber_delta,
             self.manifest.reward_reduction,
         )
-        rewards = reward_from_distance(dist).numpy().astype(np.float32)
+        # The reward the service serves for this version: its manifest's transform.
+        rewards = reward_from_distance(dist, self.manifest.reward_transform).numpy().astype(np.float32)
         for i, info in enumerate(infos):
             info["env_reward"] = float(env_rewards[i])
             info["dpn_distance"] = float(dist[i])
@@ -149,6 +149,8 @@ def run(cfg: Config, venv: VecEnv) -> tuple[float, float, np.ndarray]:
         venv,
         seed=cfg.seed,
         learning_starts=cfg.learning_starts,
+        train_freq=cfg.train_freq,
+        gradient_steps=cfg.gradient_steps,
         buffer_size=cfg.steps + cfg.n_envs,
         device="cpu",
         verbose=0,
@@ -274,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         for name, m in median.items()
     ]
-    # Relative: a random-init encoder's rewards reach -exp(6) or so, where float32 rounding is ~1e-5.
+    # Relative: float32 rounding of a reward is ~1e-7 of it, whatever its transform's scale.
     local = rewards["in-process"]
     mismatch = {n: float((np.abs(r - local) / np.abs(local)).max()) for n, r in rewards.items()}
     print(

@@ -16,6 +16,10 @@ torch thread count, in one process tree (this process is the client; servers are
 - batching: 16 concurrent single-image clients with dynamic batching on (max_batch 64) and off (1),
   next to the in-process forward pass at batch 1 and at batch 16 (what batching could give at most
   if a request cost nothing but its share of the pass).
+- zenoh tcp / zenoh tls: the secured path against the plain one, two `dpn serve` side by side
+  (fp32), Zenoh over plain tcp/ and over mutual TLS (tls/, certificates made with openssl): latency
+  and images/s per batch size, and throughput with `--inflight` calls in flight (`--tls-only`: just
+  these rows, a quick check).
 The machine is shared, so its load drifts: every server row is measured --repeats times, each time
 right after the ceiling at the same batch and precision, and reports the median of those repeats
 (its ratio: the median of the repeats' ratios). The batching rows alternate "off" and "on" servers
@@ -61,7 +65,7 @@ from serve_report import (
     scrape,
     split_of,
 )
-from serve_servers import dpn_serve, litserve
+from serve_servers import dpn_serve, litserve, tls_pair_rows
 
 from metric.checkpoint import load_version, save_version, version_path
 from metric.encoder import EncoderConfig, build_encoder
@@ -98,6 +102,10 @@ class Config:
     """The service's batching delay."""
     litserve: bool = True
     """Also run the LitServe peer (needs `pip install litserve`)."""
+    tls: bool = True
+    """Also run the plain-vs-mutual-TLS Zenoh row pair."""
+    tls_only: bool = False
+    """Run only that pair (no ceiling, HTTP, LitServe or batching rows)."""
     out: Path = Path("bench/results/serve.json")
     """Where the JSON results go."""
 
@@ -252,6 +260,10 @@ def run(cfg: Config) -> dict[str, Any]:
         config = EncoderConfig(image_size=cfg.image_size, channels=(32, 32, 32, 32), strides=(2, 2, 1, 1))
         torch.manual_seed(0)
         save_version(repo, "bench", build_encoder(config), config, method="dpn")
+        secured = tls_pair_rows(repo, cfg, Path(tmp) / "tls") if cfg.tls or cfg.tls_only else []
+        if cfg.tls_only:
+            print_tls(secured, cfg)
+            return {"config": _jsonable(cfg), "machine": info, "tls": [asdict(r) for r in secured]}
         ceiling = Ceiling(repo, cfg)
         served: list[Row] = []
         splits: list[Split] = []
@@ -282,14 +294,28 @@ def run(cfg: Config) -> dict[str, Any]:
         f"median of {cfg.repeats} alternating repeats)",
         batching,
     )
+    print_tls(secured, cfg)
     print(f"\nbf16 autocast vs fp32 embeddings: {error}")
     print(f"load average: {info['load_avg_at_start']} at start, {info['load_avg_at_end']} at end")
     return {
-        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+        "config": _jsonable(cfg), "tls": [asdict(r) for r in secured],
         "machine": info, "rows": [asdict(r) for r in rows], "batching": [asdict(r) for r in batching],
         "splits": [{**asdict(s), "outside_ms": s.outside_ms, "server_other_ms": s.server_other_ms} for s in splits],
         "bf16_error": error,
     }  # fmt: skip
+
+
+def _jsonable(cfg: Config) -> dict[str, Any]:
+    return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
+
+
+def print_tls(rows: list[Row], cfg: Config) -> None:
+    if rows:
+        print_table(
+            f"zenoh over mutual TLS against plain tcp (ratio = tls images/s over the tcp repeat just "
+            f"before; median of {cfg.repeats} alternating repeats)",
+            rows,
+        )
 
 
 def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:

@@ -4,24 +4,21 @@ Images go as one npy body (`application/x-npy`, uint8 [N, H, W, 3]) and come bac
 `encoding="json"` sends base64 PNGs instead, as any other language would. Every call is idempotent
 (embed and reward are pure, goal writes are PUTs), so connection errors and 503s are retried with
 exponential backoff; each retry is logged, and so is the recovery, which is how a learner's log shows
-that it rode out a service restart.
+that it rode out a service restart. What both transports share is in clients/core.py.
 """
 
 from __future__ import annotations
 
 import logging
-import time
-from dataclasses import dataclass
 from typing import Any, Literal
 from urllib.parse import quote
 
 import httpx
 import numpy as np
 
-from clients.chunking import BatchLimit, join_embeddings, join_rewards
+from clients.core import ClientCore, RetryPolicy, as_image
 from clients.results import (
     UNNAMED_TRANSFORM,
-    BadRequest,
     ClientError,
     EmbedResult,
     GoalInfo,
@@ -32,74 +29,18 @@ from clients.results import (
     goal_info,
     model_info,
 )
-from metric.wire import (
-    JSON_MEDIA_TYPE,
-    NPY_MEDIA_TYPE,
-    WireError,
-    check_image_batch,
-    decode_npy,
-    encode_npy,
-    encode_png,
-)
-
-log = logging.getLogger("clients.http")
+from metric.wire import JSON_MEDIA_TYPE, NPY_MEDIA_TYPE, decode_npy, encode_npy, encode_png
 
 Encoding = Literal["npy", "json"]
 
-
-@dataclass(frozen=True)
-class RetryPolicy:
-    """How long a call keeps trying when the service is unreachable or answers 503."""
-
-    attempts: int = 6
-    """Tries in all (1: never retry)."""
-    backoff_s: float = 0.1
-    """Wait before the first retry; doubled after each."""
-    max_backoff_s: float = 2.0
-    """Cap on one wait."""
-    deadline_s: float | None = None
-    """If set, keep retrying until this many seconds have passed instead of counting attempts."""
-
-    def waits(self) -> Any:
-        """Yields the wait before each retry; stops when the policy is spent."""
-        start = time.monotonic()
-        wait = self.backoff_s
-        tries = 1
-        while True:
-            if self.deadline_s is not None:
-                left = self.deadline_s - (time.monotonic() - start)
-                if left <= 0:
-                    return
-                yield min(wait, left)
-            else:
-                if tries >= self.attempts:
-                    return
-                yield wait
-            tries += 1
-            wait = min(wait * 2, self.max_backoff_s)
+__all__ = [
+    "Encoding",
+    "RetryPolicy",
+    "RewardClient",
+]  # RetryPolicy lives in clients.core; kept importable here
 
 
-def as_images(images: Any, what: str = "images") -> np.ndarray:
-    """uint8 [N, H, W, 3] (a single [H, W, 3] image becomes N = 1); BadRequest naming the problem."""
-    array = np.asarray(images)
-    if array.ndim == 3:
-        array = array[None]
-    try:
-        return check_image_batch(np.ascontiguousarray(array), what)
-    except WireError as exc:
-        raise BadRequest(str(exc)) from exc
-
-
-def as_image(image: Any, what: str = "goal_image") -> np.ndarray:
-    array = np.asarray(image)
-    if array.ndim == 4 and len(array) == 1:
-        array = array[0]
-    if array.dtype != np.uint8 or array.ndim != 3 or array.shape[-1] != 3:
-        raise BadRequest(f"{what} must be one uint8 [H, W, 3] image, got {array.dtype} {list(array.shape)}")
-    return np.ascontiguousarray(array)
-
-
-class RewardClient:
+class RewardClient(ClientCore):
     """Client of one reward service over HTTP.
 
     Args:
@@ -114,6 +55,8 @@ class RewardClient:
         max_batch: most images per request; bigger batches are split and the replies joined (None:
             send whole, and learn the service's max_batch from its first 413 for too many images).
     """
+
+    log = logging.getLogger("clients.http")
 
     def __init__(
         self,
@@ -130,12 +73,9 @@ class RewardClient:
     ) -> None:
         if encoding not in ("npy", "json"):
             raise ValueError(f"encoding must be 'npy' or 'json', got {encoding!r}")
+        super().__init__(model, version, retry, max_batch)
         self.url = url.rstrip("/")
-        self.model = model
-        self.version = version
         self.encoding: Encoding = encoding
-        self.retry = retry or RetryPolicy()
-        self.limit = BatchLimit(max_batch)
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self._http = httpx.Client(
             base_url=self.url,
@@ -146,16 +86,6 @@ class RewardClient:
         )
 
     # ------------------------------------------------------------ inference
-
-    def embed(self, images: Any, *, model: str | None = None, version: int | None = None) -> EmbedResult:
-        """Embeddings float32 [N, D] of uint8 [N, H, W, 3] images (split by max_batch, see chunking)."""
-        batch = as_images(images)
-        model = model or self.model
-
-        def call(chunk: np.ndarray, version: int | None) -> EmbedResult:
-            return self._embed_once(chunk, model, version)
-
-        return self.limit.chunked(call, batch, version or self.version, join_embeddings)
 
     def _embed_once(self, batch: np.ndarray, model: str | None, version: int | None) -> EmbedResult:
         if self.encoding == "npy":
@@ -173,30 +103,6 @@ class RewardClient:
             embeddings = np.asarray(response.json()["embeddings"], dtype=np.float32)
         name, served = _served(response)
         return EmbedResult(embeddings, name, served)
-
-    def reward(
-        self,
-        images: Any,
-        *,
-        goal_id: str | None = None,
-        goal_image: Any = None,
-        model: str | None = None,
-        version: int | None = None,
-        reward_transform: str | None = None,
-    ) -> RewardResult:
-        """DPN rewards and distances of images against a registered goal or a goal image.
-
-        `reward_transform`: "neg-distance" or "paper"; None takes the model's (docs/wire.md)."""
-        if (goal_id is None) == (goal_image is None):
-            raise BadRequest("give exactly one of goal_id and goal_image")
-        batch = as_images(images)
-        goal = None if goal_image is None else as_image(goal_image)
-        model = model or self.model
-
-        def call(chunk: np.ndarray, version: int | None) -> RewardResult:
-            return self._reward_once(chunk, goal_id, goal, model, version, reward_transform)
-
-        return self.limit.chunked(call, batch, version or self.version, join_rewards)
 
     def _reward_once(
         self,
@@ -264,19 +170,10 @@ class RewardClient:
 
     # ------------------------------------------------------------ models and versions
 
-    def models(self) -> list[ModelInfo]:
-        """Every served model with its versions (present, loaded, active, manifests)."""
-        return [model_info(m) for m in self._send("GET", "/v1/models").json()["models"]]
-
-    def model_info(self, name: str | None = None) -> ModelInfo:
-        name = name or self.model or self._default_model()
-        return model_info(self._send("GET", f"/v1/models/{quote(name, safe='')}").json())
-
-    def active_version(self, name: str | None = None) -> int:
-        info = self.model_info(name)
-        if info.active is None:
-            raise Unavailable(f"model {info.name!r} has no active version yet")
-        return info.active
+    def _models_body(self, name: str | None) -> dict[str, Any]:
+        path = "/v1/models" if name is None else f"/v1/models/{quote(name, safe='')}"
+        body: dict[str, Any] = self._send("GET", path).json()
+        return body
 
     def activate(self, version: int, name: str | None = None) -> ModelInfo:
         """Make `version` active (admin: needs the token). Also how a rollback is done."""
@@ -286,14 +183,6 @@ class RewardClient:
                 "POST", f"/v1/models/{quote(name, safe='')}/activate", json={"version": version}
             ).json()
         )
-
-    def pin(self, version: int | None = None) -> int:
-        """Pin every later call to `version` (default: the version active now); returns it."""
-        self.version = version if version is not None else self.active_version()
-        return self.version
-
-    def unpin(self) -> None:
-        self.version = None
 
     def ready(self) -> bool:
         """Whether /readyz says a model is loaded and warmed (False if unreachable; no retries)."""
@@ -305,56 +194,28 @@ class RewardClient:
     def metrics_text(self) -> str:
         return self._send("GET", "/metrics").text
 
-    def _default_model(self) -> str:
-        default = self._send("GET", "/v1/models").json().get("default")
-        if default is None:
-            raise Unavailable("the service serves no model")
-        return str(default)
-
     # ------------------------------------------------------------ plumbing
+
+    def _where(self) -> str:
+        return f"at {self.url}"
 
     def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         """One call, retried on connection errors and 503 per the policy; typed errors otherwise."""
-        waits = self.retry.waits()
-        failures = 0
-        first_failure = 0.0
-        while True:
+
+        def attempt() -> httpx.Response:
             try:
                 response = self._http.request(method, path, **kwargs)
             except httpx.TransportError as exc:
-                problem: str = f"{type(exc).__name__}: {exc}"
-                error: ClientError = Unavailable(f"reward service at {self.url} unreachable ({problem})")
-            else:
-                if response.status_code < 400:
-                    if failures:
-                        log.warning(
-                            "reward service at %s is back after %d failed tries (%.1f s); continuing",
-                            self.url,
-                            failures,
-                            time.monotonic() - first_failure,
-                        )
-                    return response
-                error = error_for_status(response.status_code, _detail(response), _json_body(response))
-                if response.status_code != 503:
-                    raise error
-                problem = f"503 {error.message}"
-            if not failures:
-                first_failure = time.monotonic()
-            failures += 1
-            wait = next(waits, None)
-            if wait is None:
-                raise error
-            log.warning("%s %s: %s; retry %d in %.2f s", method, path, problem, failures, wait)
-            time.sleep(wait)
+                problem = f"{type(exc).__name__}: {exc}"
+                raise Unavailable(f"reward service at {self.url} unreachable ({problem})") from exc
+            if response.status_code >= 400:
+                raise error_for_status(response.status_code, _detail(response), _json_body(response))
+            return response
+
+        return self._retrying(attempt, f"{method} {path}")
 
     def close(self) -> None:
         self._http.close()
-
-    def __enter__(self) -> RewardClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _params(**fields: Any) -> dict[str, Any]:

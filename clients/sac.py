@@ -33,32 +33,36 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv
 
+from clients.core import open_reward_source
 from clients.envs import (
     GYM_PREFIX,
     GymOptions,
     check_gym_flags,
     make_vec_env,
     model_image_size,
-    register_goal,
     register_goal_image,
     served_transform,
     set_gym_options,
 )
-from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.results import ClientError
 from clients.sac_callbacks import DISTRACTOR, EpisodeLog, Evaluation
+from clients.sac_options import SacOptions
 from clients.sim_worker import Config as WorkerConfig
+from clients.sim_worker import ensure_goal
 from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
-from clients.wrappers import DistanceRewardVecEnv, EnvRewardVecEnv, ServiceRewardVecEnv
+from clients.wrappers import DistanceRewardVecEnv, EnvRewardVecEnv, RewardSource, ServiceRewardVecEnv
 from metric.reward import RewardTransform
+from metric.zenoh_config import ZenohMode, ZenohTLS
 
 log = logging.getLogger("clients.sac")
 
 
-@dataclass
-class Config:
+@dataclass(frozen=True)
+class Config(SacOptions):
     """Train SB3 SAC with rewards from the DPN reward service and log the true goal distance."""
+
+    # learning_starts, train_freq, gradient_steps, eval_every, eval_episodes: from SacOptions.
 
     env: str = "reacher"
     """Environment: reacher, pusher, rope (see clients.envs.ENVS), or gym:<id> (any registered gymnasium env)."""
@@ -96,22 +100,20 @@ class Config:
     """Zenoh keys of running `dpn sim-worker`s (with --workers zenoh)."""
     zenoh_connect: list[str] = field(default_factory=list)
     """Zenoh endpoints (reward service and/or sim workers)."""
+    zenoh_mode: ZenohMode = "peer"
+    """Zenoh session mode: client talks to its router only (what a router with access control needs)."""
+    zenoh_tls_ca: Path | None = None
+    """CA certificate (PEM) for mutual TLS: with the two below, every endpoint is tls/<host>:<port>."""
+    zenoh_tls_cert: Path | None = None
+    """The learner's certificate (PEM), signed by that CA (CN dpn-learner in deploy/zenoh-router-acl.json5)."""
+    zenoh_tls_key: Path | None = None
+    """The private key (PEM) of --zenoh-tls-cert."""
     namespace: str = "dpn"
     """The reward service's Zenoh namespace."""
     seed: int = 0
     """Seed of SAC and the envs."""
-    learning_starts: int = 100
-    """Random steps before SAC's first update (SB3's default)."""
-    train_freq: int = 1
-    """SAC updates every this many env steps (per env; SB3's default: 1)."""
-    gradient_steps: int = 1
-    """Gradient steps per SAC update (SB3's default: 1; -1: as many as env steps collected)."""
     buffer_size: int = 1_000_000
     """Replay buffer transitions (SB3's default; with --follow-active each also keeps a frame)."""
-    eval_every: int = 1_000
-    """Env steps between evaluations (and at the end)."""
-    eval_episodes: int = 4
-    """Deterministic evaluation episodes per evaluation."""
     retry_s: float = 120.0
     """How long a reward request keeps retrying while the service is down (e.g. a restart)."""
     torch_threads: int = 1
@@ -120,23 +122,23 @@ class Config:
     """Output folder: train.csv, eval.csv, result.json, rl.log, tb/ (TensorBoard)."""
 
 
-def reward_client(config: Config, session: Any = None) -> Any:
-    retry = RetryPolicy(deadline_s=config.retry_s, max_backoff_s=2.0)
-    if config.reward == "zenoh":
-        from clients.zenoh_client import ZenohRewardClient
-
-        return ZenohRewardClient(
-            config.zenoh_connect, config.namespace, config.model, retry=retry, session=session
-        )
-    if not config.reward.startswith(("http://", "https://")):
-        raise ValueError(f"--reward must be an http(s) URL, 'zenoh' or 'env', got {config.reward!r}")
-    return RewardClient(config.reward, config.model, retry=retry)
+def reward_client(config: Config, session: Any = None) -> RewardSource:
+    """The service's client over the transport `--reward` names (HTTP or Zenoh)."""
+    return open_reward_source(
+        config.reward, config.model, retry_s=config.retry_s, connect=config.zenoh_connect,
+        namespace=config.namespace, session=session, mode=config.zenoh_mode, tls=zenoh_tls(config),
+    )  # fmt: skip
 
 
-def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, ServiceRewardVecEnv | None]:
-    """The training VecEnv, and the reward wrapper when it lives in the learner."""
-    oracle = config.reward == "env"
-    pinned = None if (oracle or config.follow_active) else (config.version or client.active_version())
+def zenoh_tls(config: Config) -> ZenohTLS | None:
+    return ZenohTLS.from_flags(config.zenoh_tls_ca, config.zenoh_tls_cert, config.zenoh_tls_key)
+
+
+def build_env(
+    config: Config, client: RewardSource | None, session: Any
+) -> tuple[VecEnv, ServiceRewardVecEnv | None]:
+    """The training VecEnv, and the reward wrapper when it lives in the learner (no client: the oracle)."""
+    pinned = None if (client is None or config.follow_active) else (config.version or client.active_version())
     if config.workers != "none":
         worker = WorkerConfig(
             env=config.env,
@@ -147,6 +149,10 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
             version=pinned,
             namespace=config.namespace,
             zenoh_connect=config.zenoh_connect,
+            zenoh_mode=config.zenoh_mode,
+            zenoh_tls_ca=config.zenoh_tls_ca,
+            zenoh_tls_cert=config.zenoh_tls_cert,
+            zenoh_tls_key=config.zenoh_tls_key,
             retry_s=config.retry_s,
         )
         links = (
@@ -165,13 +171,13 @@ def build_env(config: Config, client: Any, session: Any) -> tuple[VecEnv, Servic
             # The workers send the model's served reward and the distance; the learner picks.
             return DistanceRewardVecEnv(venv, config.reward_transform), None
         return venv, None
-    if oracle:
+    if client is None:
         return EnvRewardVecEnv(make_vec_env(config.env, config.task, 64, config.n_envs, render=False)), None
     size = model_image_size(client, config.model, pinned)
     if config.goal_image is not None:
         goal_id = register_goal_image(client, config.goal_image, size)
     else:
-        goal_id = register_goal(client, config.env, config.task, size)
+        goal_id = ensure_goal(client, config.env, config.task, size)  # no write where the goal is there
     wrapper = ServiceRewardVecEnv(
         make_vec_env(config.env, config.task, size, config.n_envs),
         client,
@@ -227,19 +233,15 @@ def check_config(config: Config) -> None:
     for flag, value, low in (
         ("--steps", config.steps, 1),
         ("--n-envs", config.n_envs, 1),
-        ("--train-freq", config.train_freq, 1),
-        ("--eval-every", config.eval_every, 1),
-        ("--eval-episodes", config.eval_episodes, 1),
-        ("--learning-starts", config.learning_starts, 0),
     ):
         if value < low:
             raise ValueError(f"{flag}: must be >= {low}, got {value}")
-    if config.gradient_steps == 0 or config.gradient_steps < -1:
-        raise ValueError(f"--gradient-steps: must be >= 1 or -1, got {config.gradient_steps}")
+    config.check()  # the SAC options' own rules
     if config.reward not in ("zenoh", "env") and not config.reward.startswith(("http://", "https://")):
         raise ValueError(f"--reward: must be an http(s) URL, 'zenoh' or 'env', got {config.reward!r}")
     if (config.reward == "zenoh" or config.workers == "zenoh") and not config.zenoh_connect:
-        # Scouting is off in our Zenoh configs: without an endpoint nothing would ever answer.
+        # Scouting is off by default (metric.zenoh_config.MULTICAST_SCOUTING): without an endpoint
+        # nothing would ever answer.
         raise ValueError("--zenoh-connect: required with --reward zenoh or --workers zenoh")
     if config.follow_active and config.workers != "none":
         raise ValueError("--follow-active relabels from frames kept in the learner: use --workers none")
@@ -268,7 +270,9 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
 
         from metric.zenoh_config import zenoh_config
 
-        session = zenoh.open(zenoh_config("peer", connect=config.zenoh_connect, multicast_scouting=False))
+        session = zenoh.open(
+            zenoh_config(config.zenoh_mode, connect=config.zenoh_connect, tls=zenoh_tls(config))
+        )
     client = None if config.reward == "env" else reward_client(config, session)
     venv, wrapper = build_env(config, client, session)
     # What SAC's reward is, for result.json: the env's (None), the one asked for, or the model's.

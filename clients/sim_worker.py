@@ -26,15 +26,18 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from clients.envs import make_vec_env, model_image_size, register_goal
-from clients.http_client import RetryPolicy, RewardClient
+from clients.core import RewardSource, open_reward_source
+from clients.envs import goal_id_for, goal_image, make_vec_env, model_image_size
+from clients.results import NotFound
 from clients.wrappers import EnvRewardVecEnv, ServiceRewardVecEnv
+from metric.zenoh_config import MULTICAST_SCOUTING, ZenohMode, ZenohTLS
 
 log = logging.getLogger("clients.sim_worker")
 
@@ -69,10 +72,21 @@ class Config:
     """Zenoh endpoints to connect to, e.g. tcp/10.0.0.5:7447."""
     zenoh_listen: list[str] = field(default_factory=list)
     """Zenoh endpoints to listen on (so that learners can connect to this worker)."""
-    zenoh_scouting: bool = False
-    """Zenoh multicast scouting."""
+    zenoh_scouting: bool = MULTICAST_SCOUTING
+    """Zenoh multicast scouting (off: talk to the endpoints named; on: find peers on a LAN)."""
+    zenoh_mode: ZenohMode = "peer"
+    """Zenoh session mode: client talks to its router only (what a router with access control needs)."""
+    zenoh_tls_ca: Path | None = None
+    """CA certificate (PEM) for mutual TLS: with the two below, every endpoint is tls/<host>:<port>."""
+    zenoh_tls_cert: Path | None = None
+    """This worker's certificate (PEM), signed by that CA (CN dpn-sim-worker in deploy/zenoh-router-acl.json5)."""
+    zenoh_tls_key: Path | None = None
+    """The private key (PEM) of --zenoh-tls-cert."""
     retry_s: float = 120.0
     """How long a reward request keeps retrying while the service is down (restarts)."""
+
+    def tls(self) -> ZenohTLS | None:
+        return ZenohTLS.from_flags(self.zenoh_tls_ca, self.zenoh_tls_cert, self.zenoh_tls_key)
 
 
 def _space(space: spaces.Space[Any]) -> dict[str, Any]:
@@ -105,47 +119,64 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+def ensure_goal(client: RewardSource, name: str, task: int, image_size: int) -> str:
+    """The task's goal on the service: written only where the service lacks it or holds another image.
+
+    Behind a router with access control only an ops identity writes goals
+    (deploy/zenoh-router-acl.json5): a worker then finds the goal an operator registered, and
+    writes nothing. Elsewhere the first worker registers it, as before."""
+    goal_id = goal_id_for(name, task, image_size)
+    image = goal_image(name, task, image_size)
+    try:
+        if np.array_equal(client.goal_image(goal_id), image):
+            return goal_id
+    except NotFound:
+        pass
+    client.put_goal(goal_id, image)
+    return goal_id
+
+
 class SimWorker:
     """A VecEnv with service rewards, driven by reset/step messages (transport-free)."""
 
     def __init__(self, config: Config, zenoh_session: Any = None) -> None:
         self.config = config
-        self.client: Any = None
+        self.client: RewardSource | None = None
         if config.reward == "env":
             venv: VecEnv = EnvRewardVecEnv(
                 make_vec_env(config.env, config.task, config.image_size or 64, config.n_envs, render=False)
             )
         else:
-            self.client = self._client(config, zenoh_session)
-            size = config.image_size or model_image_size(self.client, config.model, config.version)
-            goal_id = register_goal(self.client, config.env, config.task, size)
-            pinned = None if config.follow_active else config.version
-            venv = ServiceRewardVecEnv(
-                make_vec_env(config.env, config.task, size, config.n_envs),
-                self.client,
-                goal_id,
-                version=pinned,
-                follow_active=config.follow_active,
+            self.client = open_reward_source(
+                config.reward,
+                config.model,
+                retry_s=config.retry_s,
+                connect=config.zenoh_connect,
+                namespace=config.namespace,
+                scouting=config.zenoh_scouting,
+                session=zenoh_session,
+                tls=config.tls(),
+                mode=config.zenoh_mode,
             )
+            try:
+                venv = self._service_env(config, self.client)
+            except BaseException:
+                self.client.close()  # its Zenoh session would outlive a worker that never started
+                raise
         self.venv = venv
 
     @staticmethod
-    def _client(config: Config, session: Any) -> Any:
-        retry = RetryPolicy(deadline_s=config.retry_s, max_backoff_s=2.0)
-        if config.reward == "zenoh":
-            from clients.zenoh_client import ZenohRewardClient
-
-            return ZenohRewardClient(
-                config.zenoh_connect,
-                config.namespace,
-                config.model,
-                retry=retry,
-                session=session,
-                scouting=config.zenoh_scouting,
-            )
-        if not config.reward.startswith(("http://", "https://")):
-            raise ValueError(f"reward must be an http(s) URL, 'zenoh' or 'env', got {config.reward!r}")
-        return RewardClient(config.reward, config.model, retry=retry)
+    def _service_env(config: Config, client: RewardSource) -> VecEnv:
+        size = config.image_size or model_image_size(client, config.model, config.version)
+        goal_id = ensure_goal(client, config.env, config.task, size)
+        pinned = None if config.follow_active else config.version
+        return ServiceRewardVecEnv(
+            make_vec_env(config.env, config.task, size, config.n_envs),
+            client,
+            goal_id,
+            version=pinned,
+            follow_active=config.follow_active,
+        )
 
     def spec(self) -> dict[str, Any]:
         # What a learner checks against its own flags: a worker on another task or model would
@@ -289,16 +320,23 @@ def main(argv: list[str]) -> int:
     import tyro
     import zenoh
 
-    from metric.zenoh_config import zenoh_config
+    from metric.zenoh_config import unreachable_warning, zenoh_config
 
     config = tyro.cli(Config, args=argv, prog="dpn sim-worker")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
 
     torch.set_num_threads(1)
-    session = zenoh.open(
-        zenoh_config("peer", config.zenoh_listen, config.zenoh_connect, config.zenoh_scouting)
-    )
+    flags = (config.zenoh_listen, config.zenoh_connect, config.zenoh_scouting)
+    warning = unreachable_warning(*flags, None)
+    if warning is not None:
+        log.warning("%s (--zenoh-listen, --zenoh-connect, --zenoh-scouting)", warning)
+    try:
+        conf = zenoh_config(config.zenoh_mode, *flags, tls=config.tls())
+        session = zenoh.open(conf)
+    except Exception as exc:  # a bad endpoint or TLS file, an unreachable router (client mode)
+        print(f"dpn sim-worker: {exc}", file=sys.stderr)
+        return 1
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     worker = SimWorker(config, session)
     try:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any, Protocol, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -31,8 +31,21 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from clients.results import RewardResult
+from clients.core import RewardSource
 from metric.reward import REWARD_TRANSFORMS, RewardTransform, reward_from_distance
+
+__all__ = [  # RewardSource lives in clients.core, next to the clients that implement it
+    "DISTANCE_KEY",
+    "IMAGE_KEY",
+    "DistanceRewardVecEnv",
+    "EnvRewardVecEnv",
+    "FrameInInfo",
+    "RewardSource",
+    "ServiceReward",
+    "ServiceRewardVecEnv",
+    "VersionTracker",
+    "check_transform",
+]
 
 log = logging.getLogger("clients.wrappers")
 
@@ -47,23 +60,6 @@ def check_transform(transform: str | None) -> RewardTransform | None:
             f"reward transform must be one of {', '.join(REWARD_TRANSFORMS)} or None, got {transform!r}"
         )
     return transform
-
-
-class RewardSource(Protocol):
-    """What the wrappers need from a client (`RewardClient` over HTTP or `ZenohRewardClient`)."""
-
-    def reward(
-        self,
-        images: Any,
-        *,
-        goal_id: str | None = None,
-        goal_image: Any = None,
-        model: str | None = None,
-        version: int | None = None,
-        reward_transform: str | None = None,
-    ) -> RewardResult: ...
-
-    def active_version(self, name: str | None = None) -> int: ...
 
 
 VersionHook = Callable[[int | None, int], None]

@@ -4,35 +4,31 @@ Queries go to `<ns>/embed`, `<ns>/reward`, `<ns>/models` and `<ns>/goals/{put,ge
 (docs/wire.md): the payload is DPN tensor frames, model/version/goal_id ride in a JSON attachment, and
 a failure comes back as `reply_err` with `{"status", "detail"}`, which becomes the same typed exception
 the HTTP client raises. Goals live in the service's goal store, so a goal registered here is usable
-over HTTP and the other way round.
+over HTTP and the other way round. What both transports share (chunking, pins, retries) is in
+clients/core.py.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import zenoh
 
-from clients.chunking import BatchLimit, join_embeddings, join_rewards
-from clients.http_client import RetryPolicy, as_image, as_images
+from clients.core import ClientCore, RetryPolicy, as_image
 from clients.results import (
     UNNAMED_TRANSFORM,
-    BadRequest,
     ClientError,
     EmbedResult,
     GoalInfo,
-    ModelInfo,
     RewardResult,
     ServerError,
     Unavailable,
     error_for_status,
     goal_info,
-    model_info,
 )
 from metric.wire import (
     FRAME_MEDIA_TYPE,
@@ -42,12 +38,10 @@ from metric.wire import (
     encode_attachment,
     encode_frames,
 )
-from metric.zenoh_config import zenoh_config
-
-log = logging.getLogger("clients.zenoh")
+from metric.zenoh_config import MULTICAST_SCOUTING, ZenohMode, ZenohTLS, zenoh_config
 
 
-class ZenohRewardClient:
+class ZenohRewardClient(ClientCore):
     """Client of the reward service's Zenoh queryables.
 
     Args:
@@ -57,10 +51,15 @@ class ZenohRewardClient:
         token: the admin token, sent with goal writes (needed where the service sets admin_goal_writes).
         timeout_s: how long one query waits for its reply.
         retry: retries while no service answers (restart, not yet up); 503s are retried too.
-        scouting: Zenoh multicast scouting (off unless asked: explicit endpoints are predictable).
+        scouting: Zenoh multicast scouting (metric.zenoh_config's default: off, endpoints are explicit).
+        tls: mutual TLS files (`metric.zenoh_config.ZenohTLS`): the endpoints are then tls/<host>:<port>.
+        mode: the Zenoh session's mode; "client" talks to its router only, which a router with access
+            control needs (deploy/zenoh-router-acl.json5), "peer" may also link to other peers directly.
         session: an open zenoh.Session to use instead of opening one (it is not closed by `close`).
         max_batch: as for `RewardClient` (split bigger batches; None: learn it from the first 413).
     """
+
+    log = logging.getLogger("clients.zenoh")
 
     def __init__(
         self,
@@ -72,71 +71,53 @@ class ZenohRewardClient:
         token: str | None = None,
         timeout_s: float = 10.0,
         retry: RetryPolicy | None = None,
-        scouting: bool = False,
+        scouting: bool = MULTICAST_SCOUTING,
         session: Any = None,
         max_batch: int | None = None,
+        tls: ZenohTLS | None = None,
+        mode: ZenohMode = "peer",
     ) -> None:
+        super().__init__(model, version, retry, max_batch)
         self.namespace = namespace
-        self.model = model
-        self.version = version
         self.token = token
         self.timeout_s = timeout_s
-        self.retry = retry or RetryPolicy()
-        self.limit = BatchLimit(max_batch)
         self._own_session = session is None
         self.session = session or zenoh.open(
-            zenoh_config("peer", connect=connect, multicast_scouting=scouting)
+            zenoh_config(mode, connect=connect, multicast_scouting=scouting, tls=tls)
         )
         self.queries = 0
 
     # ------------------------------------------------------------ inference
 
-    def embed(self, images: Any, *, model: str | None = None, version: int | None = None) -> EmbedResult:
-        batch = as_images(images)
-        model = model or self.model
+    def _embed_once(self, batch: np.ndarray, model: str | None, version: int | None) -> EmbedResult:
+        frames, meta = self._query("embed", encode_frames(batch), _meta(model, version))
+        return EmbedResult(np.array(frames[0], dtype=np.float32), *_served(meta))
 
-        def call(chunk: np.ndarray, version: int | None) -> EmbedResult:
-            frames, meta = self._query("embed", encode_frames(chunk), _meta(model, version))
-            return EmbedResult(np.array(frames[0], dtype=np.float32), *_served(meta))
-
-        return self.limit.chunked(call, batch, version or self.version, join_embeddings)
-
-    def reward(
+    def _reward_once(
         self,
-        images: Any,
-        *,
-        goal_id: str | None = None,
-        goal_image: Any = None,
-        model: str | None = None,
-        version: int | None = None,
-        reward_transform: str | None = None,
+        batch: np.ndarray,
+        goal_id: str | None,
+        goal: np.ndarray | None,
+        model: str | None,
+        version: int | None,
+        transform: str | None,
     ) -> RewardResult:
-        """As `RewardClient.reward`: `reward_transform` None takes the model's."""
-        if (goal_id is None) == (goal_image is None):
-            raise BadRequest("give exactly one of goal_id and goal_image")
-        batch = as_images(images)
-        goal = None if goal_image is None else as_image(goal_image)
-        model = model or self.model
-
-        def call(chunk: np.ndarray, version: int | None) -> RewardResult:
-            meta = _meta(model, version)
-            if reward_transform is not None:
-                meta["reward_transform"] = reward_transform
-            if goal is not None:
-                payload = encode_frames(chunk, goal)
-            else:
-                payload, meta["goal_id"] = encode_frames(chunk), goal_id
-            frames, reply_meta = self._query("reward", payload, meta)
-            if len(frames) != 2:
-                raise ServerError(f"reward reply holds {len(frames)} frames, expected 2 (rewards, distances)")
-            return RewardResult(
-                np.array(frames[0], np.float32),
-                np.array(frames[1], np.float32),
-                *_served(reply_meta),
-                str(reply_meta.get("reward_transform", UNNAMED_TRANSFORM)),
-            )
-
-        return self.limit.chunked(call, batch, version or self.version, join_rewards)
+        meta = _meta(model, version)
+        if transform is not None:
+            meta["reward_transform"] = transform
+        if goal is not None:
+            payload = encode_frames(batch, goal)
+        else:
+            payload, meta["goal_id"] = encode_frames(batch), goal_id
+        frames, reply_meta = self._query("reward", payload, meta)
+        if len(frames) != 2:
+            raise ServerError(f"reward reply holds {len(frames)} frames, expected 2 (rewards, distances)")
+        return RewardResult(
+            np.array(frames[0], np.float32),
+            np.array(frames[1], np.float32),
+            *_served(reply_meta),
+            str(reply_meta.get("reward_transform", UNNAMED_TRANSFORM)),
+        )
 
     # ------------------------------------------------------------ goals (the service's goal store)
 
@@ -176,33 +157,11 @@ class ZenohRewardClient:
 
     # ------------------------------------------------------------ models and versions
 
-    def models(self) -> list[ModelInfo]:
-        return [model_info(m) for m in self._models(None)["models"]]
-
-    def model_info(self, name: str | None = None) -> ModelInfo:
-        name = name or self.model or self._models(None).get("default")
-        if name is None:
-            raise Unavailable("the service serves no model")
-        return model_info(self._models(name))
-
-    def active_version(self, name: str | None = None) -> int:
-        info = self.model_info(name)
-        if info.active is None:
-            raise Unavailable(f"model {info.name!r} has no active version yet")
-        return info.active
-
-    def pin(self, version: int | None = None) -> int:
-        self.version = version if version is not None else self.active_version()
-        return self.version
-
-    def unpin(self) -> None:
-        self.version = None
-
     def ready(self) -> bool:
         """Whether a service's liveliness token is visible under the namespace."""
         return bool(list(self.session.liveliness().get(f"{self.namespace}/service/*", timeout=1.0)))
 
-    def _models(self, name: str | None) -> dict[str, Any]:
+    def _models_body(self, name: str | None) -> dict[str, Any]:
         selector = f"{self.namespace}/models" + (f"?name={name}" if name else "")
         payload, _ = self._get(selector, None, None, "models")
         return _json(payload, "models")
@@ -218,41 +177,27 @@ class ZenohRewardClient:
         except WireError as exc:
             raise ServerError(f"{name} reply does not follow docs/wire.md: {exc}") from exc
 
+    def _where(self) -> str:
+        return f"on zenoh {self.namespace}"
+
     def _get(
         self, selector: str, payload: bytes | None, attachment: bytes | None, name: str
     ) -> tuple[bytes, bytes | None]:
         """One query with retries while nobody answers (or 503); (payload, attachment) of the reply."""
-        waits = self.retry.waits()
-        failures = 0
-        first_failure = 0.0
         kwargs: dict[str, Any] = {"timeout": self.timeout_s}
         if payload is not None:
             kwargs.update(payload=payload, encoding=FRAME_MEDIA_TYPE)
         if attachment is not None:
             kwargs["attachment"] = attachment
-        while True:
+
+        def attempt() -> tuple[bytes, bytes | None]:
             self.queries += 1
             outcome = self._get_once(selector, kwargs)
-            if not isinstance(outcome, ClientError):
-                if failures:
-                    log.warning(
-                        "reward service on zenoh %s is back after %d failed tries (%.1f s); continuing",
-                        self.namespace,
-                        failures,
-                        time.monotonic() - first_failure,
-                    )
-                return outcome
-            error = outcome
-            if not isinstance(error, Unavailable):
-                raise error
-            if not failures:
-                first_failure = time.monotonic()
-            failures += 1
-            wait = next(waits, None)
-            if wait is None:
-                raise error
-            log.warning("zenoh %s: %s; retry %d in %.2f s", name, error.message, failures, wait)
-            time.sleep(wait)
+            if isinstance(outcome, ClientError):
+                raise outcome
+            return outcome
+
+        return self._retrying(attempt, f"zenoh {name}")
 
     def _get_once(self, selector: str, kwargs: dict[str, Any]) -> tuple[bytes, bytes | None] | ClientError:
         # One replica answers each query (its queryables are complete), so the first reply is the
@@ -261,8 +206,10 @@ class ZenohRewardClient:
         try:
             reply = self.session.get(selector, **kwargs).recv()
         except zenoh.ZError:  # the query ended without any reply
+            # A router's access control drops a query it denies just as silently (no reply at all).
             return Unavailable(
-                f"no reward service answers on zenoh key {selector!r} (is one running and connected?)"
+                f"no reward service answers on zenoh key {selector!r} (is one running and connected, "
+                "and, behind a router with access control, may this identity send it?)"
             )
         if reply.ok is not None:
             sample = reply.ok
@@ -283,12 +230,6 @@ class ZenohRewardClient:
     def close(self) -> None:
         if self._own_session:
             self.session.close()
-
-    def __enter__(self) -> ZenohRewardClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _meta(model: str | None, version: int | None) -> dict[str, Any]:

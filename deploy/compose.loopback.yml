@@ -56,6 +56,9 @@ services:
       - "1"
     environment:
       DPN_ADMIN_TOKEN: ${DPN_ADMIN_TOKEN:-}
+      # The HTTP port is published on loopback only, and the sim workers write their goals without the
+      # token: goal writes stay open unless asked, as on the first replica.
+      DPN_ADMIN_GOAL_WRITES: ${DPN_ADMIN_GOAL_WRITES:-false}
     volumes:
       - models:/models:ro
       - state:/state

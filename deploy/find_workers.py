@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from metric.zenoh_config import zenoh_config
 
-    with zenoh.open(zenoh_config("peer", connect=args.connect, multicast_scouting=False)) as session:
+    with zenoh.open(zenoh_config("peer", connect=args.connect)) as session:
         try:
             keys = wait_for_workers(session, args.prefix, args.expect, args.wait_s, args.settle_s)
         except TimeoutError as exc:

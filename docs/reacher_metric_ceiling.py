@@ -1,7 +1,7 @@
-"""What Spearman score can a metric of the arm's pose reach on the reacher? (docs/method.md, issue 4)
+"""What Spearman score can a metric of the arm's pose reach on the reacher? (docs/ablations/metric_ceiling.md)
 
 Scores distances computed from the ground-truth joint angles, not from images, with the same
-held-out split, pairs and goals as `dpn eval-metric` (trainer.metric_scores), against the same true
+held-out split, pairs and goals as `dpn eval-metric` (trainer.rank_scores), against the same true
 distance (fingertip to fingertip):
 
     .venv/bin/python docs/reacher_metric_ceiling.py --data data/reacher48 --goals 20
@@ -12,10 +12,10 @@ each kind would score, so a learned row is read against them rather than against
 With `--names` (as `dpn eval-metric` takes them, from `--repo`), it also scores those models against
 four true distances on the same pairs: the fingertip, the arm's pose (16 points along both links),
 elbow + fingertip, and the joint angles. With `--point-norms` as well, it scores each model's
-feature points under other reductions than the served Huber sum (docs/method.md, finding 15): the
+feature points under other reductions than the served Huber sum (docs/ablations/point_norms.md): the
 p-norm over the points' displacements, p = 2, 4, 8 and the largest one. With `--pca` as well, it
 adds the L2 distance in the latent's top 1-4 principal components (and the top 4 whitened), fitted on the frames of 400
-training episodes (no labels: docs/method.md, finding 25), and prints each model's spectrum.
+training episodes (no labels: docs/ablations/latent_shape.md), and prints each model's spectrum.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from metric.reward import Reduction, distance
 from sim.dataset import Dataset
 from sim.reacher import arm_points
 from trainer.evaluate import load_models, parse_names
-from trainer.metric_scores import (
+from trainer.rank_scores import (
     DistanceFn,
     EvalFrames,
     MetricModel,

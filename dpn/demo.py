@@ -17,10 +17,16 @@ from typing import Literal
 
 import tyro
 
+from clients.sac_options import SacOptions
+from dpn.experiment_defaults import command_line, defaults_for
+from dpn.experiment_plan import ExperimentConfig
 
-@dataclasses.dataclass
-class DemoConfig:
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig(SacOptions):
     """Run a small reacher experiment end to end (DPN vs pixel distance) and print its table."""
+
+    # The SAC options (learning_starts, ..., eval_every: SacOptions') are reacher's experiment defaults.
 
     out: Path = Path("demo")
     """Folder for everything the demo writes (dataset, models, service, runs, results)."""
@@ -41,8 +47,6 @@ class DemoConfig:
     """Optimiser steps of the DPN training (cpu preset)."""
     rl_steps: int = 5000
     """Env steps per SAC run."""
-    eval_every: int = 1000
-    """Env steps between evaluations of the SAC policies."""
     transport: Literal["zenoh", "http"] = "zenoh"
     """How SAC runs get their rewards from the service."""
     reward_transform: Literal["paper", "neg-distance"] | None = None
@@ -51,24 +55,24 @@ class DemoConfig:
     """Parallel subprocesses (0: the number of cores)."""
 
 
-def experiment_args(cfg: DemoConfig) -> list[str]:
-    return [
-        "--env", "reacher", "--methods", cfg.methods, "--tasks", cfg.tasks, "--seeds", cfg.seeds,
-        "--preset", "cpu", "--episodes", str(cfg.episodes), "--size", str(cfg.size),
-        "--train-steps", str(cfg.train_steps), "--rl-steps", str(cfg.rl_steps),
-        "--eval-every", str(cfg.eval_every), "--transport", cfg.transport,
-        "--jobs", str(cfg.jobs), "--out", str(cfg.out),
-    ] + (["--reward-transform", cfg.reward_transform] if cfg.reward_transform else [])  # fmt: skip
+def demo_experiment(cfg: DemoConfig) -> ExperimentConfig:
+    """The `dpn experiment` the demo runs: reacher's defaults, the cpu preset, and the demo's settings."""
+    return dataclasses.replace(
+        defaults_for("reacher"), methods=cfg.methods, tasks=cfg.tasks, seeds=cfg.seeds, preset="cpu",
+        episodes=cfg.episodes, size=cfg.size, train_steps=cfg.train_steps, rl_steps=cfg.rl_steps,
+        transport=cfg.transport, reward_transform=cfg.reward_transform, jobs=cfg.jobs, out=cfg.out,
+        **dataclasses.asdict(SacOptions.of(cfg)),
+    )  # fmt: skip
 
 
 def main(argv: list[str]) -> int:
     cfg = tyro.cli(DemoConfig, args=argv, prog="dpn demo")
-    from dpn import experiment
+    from dpn.experiment import run_experiment
 
-    args = experiment_args(cfg)
-    print("dpn demo = dpn experiment " + " ".join(args), flush=True)
+    experiment = demo_experiment(cfg)
+    print(f"dpn demo = {command_line(experiment)}", flush=True)
     start = time.perf_counter()
-    code = experiment.main(args)
+    code = run_experiment(experiment)
     if code == 0:
         print(
             f"demo finished in {(time.perf_counter() - start) / 60:.1f} min; table: {cfg.out / 'results.md'}, "

@@ -5,13 +5,15 @@
 
 Stages, each visible with its progress and ETA, each skipped when its output is already there:
 1. collect the random dataset (`dpn collect`), or reuse <out>/data/<env> if its manifest matches;
-2. train one model per method (`dpn train`) into <out>/models, or reuse the latest version when its
-   training config and dataset fingerprint match (an interrupted training resumes);
+2. train one model per method (`dpn train --config <out>/train/<method>/job.json`, a TrainConfig) into
+   <out>/models, or reuse the latest version when its training config and dataset fingerprint match
+   (an interrupted training resumes; dpn/experiment_train.py);
 3. serve every model on loopback (`dpn serve`, free ports) and register each task's goal image;
 4. run SAC per method x task x seed with rewards from the service over Zenoh or HTTP, plus the
    `oracle` row on the env's own reward, in parallel processes (the learned metrics' SAC reward is
-   each model's served one, or the one `--reward-transform` asks the service for); a run
-   with a matching done.json is not run again, so an interrupted experiment resumes where it stopped;
+   each model's served one, or the one `--reward-transform` asks the service for); each run is a
+   spec.json (dpn/sac_run_spec.py), and a run with a matching done.json is not run again, so an
+   interrupted experiment resumes where it stopped;
 5. measure every metric along each final policy's rollout (through the service), and write
    results.md, results.json, distance_vs_steps.png and metric_along_trajectory.png.
 """
@@ -31,14 +33,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import tyro
-
-from dpn.experiment_defaults import env_defaults
+from clients.sac_options import SacOptions
+from dpn.experiment_defaults import parse_experiment
 from dpn.experiment_plan import (
     DONE,
     ORACLE,
     PROGRESS,
-    SPEC,
     ExperimentConfig,
     Job,
     JobPool,
@@ -49,11 +49,10 @@ from dpn.experiment_plan import (
     make_plan,
     planned_runs,
     read_progress,
-    run_is_done,
     write_json,
 )
 from dpn.experiment_service import (
-    Service,
+    LoopbackService,
     StageError,
     distances_current,
     measure_rollouts,
@@ -61,20 +60,15 @@ from dpn.experiment_service import (
     serve,
     tail,
 )
-
-# Training-config fields that say where a run lives, not what it learns: ignored when reusing a model.
-LOCATION_FIELDS = {"repo", "out", "name", "data", "threads", "device", "resume"}
-_MISSING = object()
-
-
-def same_training(
-    recorded: dict[str, Any], expected: dict[str, Any], absent: dict[str, Any], ignored: set[str]
-) -> bool:
-    """Whether a recorded training config is the one expected, on every field but `ignored`.
-
-    A field the record lacks was added to the trainer after that run, which then behaved as the
-    field's default (`absent`) does: new fields default to the old behaviour."""
-    return all(recorded.get(k, absent.get(k, _MISSING)) == v for k, v in expected.items() if k not in ignored)
+from dpn.experiment_train import (
+    TRAIN_JOB,
+    expected_training,
+    model_record,
+    resumable,
+    reusable_version,
+    training_job,
+)
+from dpn.sac_run_spec import SacRunSpec
 
 
 class Experiment:
@@ -154,92 +148,41 @@ class Experiment:
 
     # ------------------------------------------------------------------ 2. models
 
-    def _train_args(self, method: str, data: Path) -> list[str]:
-        cfg = self.cfg
-        args = [
-            "--data", str(data), "--method", method, "--preset", cfg.preset, "--repo", str(self.repo),
-            "--name", method, "--out", str(self.out / "train" / method), "--seed", str(cfg.train_seed),
-            "--threads", "1",
-        ]  # fmt: skip
-        return args + (["--steps", str(cfg.train_steps)] if cfg.train_steps else [])
-
-    def _expected_training(self, method: str, data: Path, manifest: dict[str, Any]) -> dict[str, Any]:
-        # The trainer's own parser and serialiser: what `dpn train` will record for these arguments,
-        # with the fields it fills in from the dataset (image size; state size when it joins the state).
-        from trainer.run_state import config_dict
-        from trainer.train import parse_config
-
-        config = parse_config(self._train_args(method, data))
-        encoder = dataclasses.replace(config.encoder, image_size=int(manifest["image_size"]))
-        config = dataclasses.replace(config, encoder=encoder)
-        if getattr(config, "join_state", False):
-            config = dataclasses.replace(config, state_dim=int(manifest["state_dim"]))
-        return config_dict(config)
-
     def train(self, data: Path) -> dict[str, dict[str, Any]]:
-        from metric.checkpoint import list_versions, read_manifest, version_path
         from sim.dataset import Dataset
-        from trainer.config import TrainConfig
-        from trainer.run_state import RESUME_FREE_FIELDS, STATE_JSON, config_dict
+        from trainer.config import write_config
 
         start = self.stage(2, f"train {', '.join(self.plan.methods)} ({self.cfg.preset} preset)")
         dataset = Dataset.open(data)
-        absent = config_dict(TrainConfig())  # what a record made before a field existed means by it
         jobs, reused = [], []
         for method in self.plan.methods:
-            expected = self._expected_training(method, data, dataset.manifest)
-            versions = list_versions(self.repo, method)
-            if versions:
-                manifest = read_manifest(version_path(self.repo, method, versions[-1]))
-                # Compared on the config's fields: what the trainer records beyond them (e.g. how many
-                # processes trained it) says how it ran, not what it learns.
-                recorded = manifest.training_config
-                same = same_training(recorded, expected, absent, LOCATION_FIELDS)
-                if same and manifest.dataset_fingerprint == dataset.fingerprint:
-                    self.say(f"reusing {method} version {versions[-1]}: same training config and dataset")
-                    reused.append(method)
-                    continue
-            args = self._train_args(method, data)
+            job = training_job(self.cfg, method, data, self.repo, self.out / "train" / method)
+            expected = expected_training(job, dataset.manifest)
+            version = reusable_version(self.repo, method, expected, dataset.fingerprint)
+            if version is not None:
+                self.say(f"reusing {method} version {version}: same training config and dataset")
+                reused.append(method)
+                continue
             run_dir = self.out / "train" / method
-            try:
-                state = json.loads((run_dir / STATE_JSON).read_text())
-                saved = state["config"]
-                if (
-                    same_training(saved, expected, absent, RESUME_FREE_FIELDS)
-                    and state.get("dataset_fingerprint", dataset.fingerprint) == dataset.fingerprint
-                    and int(state["step"]) <= int(expected["steps"])
-                ):
-                    args.append("--resume")
-                    self.say(f"{method}: resuming the interrupted training in {run_dir}")
-            except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
-                pass
-            total = float(expected["steps"])
+            if resumable(job, expected, dataset.fingerprint):
+                job = dataclasses.replace(job, resume=True)
+                self.say(f"{method}: resuming the interrupted training in {run_dir}")
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_config(run_dir / TRAIN_JOB, job)
             progress = lambda d=run_dir: last_csv_value(d / "train.csv", "step")  # noqa: E731
-            jobs.append(
-                Job(f"train {method}", dpn_command("train", *args), run_dir / "train.log", total, progress)
-            )
+            command = dpn_command("train", "--config", str(run_dir / TRAIN_JOB))
+            jobs.append(Job(f"train {method}", command, run_dir / "train.log", float(job.steps), progress))
         finished = self.pool("train").run(jobs) if jobs else []
         self._check(finished)
-        models = {}
-        for method in self.plan.methods:
-            version = list_versions(self.repo, method)[-1]
-            manifest = read_manifest(version_path(self.repo, method, version))
-            trained = next((j for j in finished if j.name == f"train {method}"), None)
-            models[method] = {
-                "name": method, "version": version, "weights_sha256": manifest.weights_sha256,
-                "image_size": manifest.input.image_size, "steps_trained": manifest.steps_trained,
-                "reward_transform": manifest.reward_transform,
-                "dataset_fingerprint": manifest.dataset_fingerprint, "reused": method in reused,
-                "train_seconds": round(trained.seconds, 1) if trained else None,
-                "validation_metrics": manifest.validation_metrics,
-            }  # fmt: skip
+        trained = {j.name.removeprefix("train "): j.seconds for j in finished}
+        models = {m: model_record(self.repo, m, m in reused, trained.get(m)) for m in self.plan.methods}
         self.timed("train", start, trained=[j.name for j in finished], reused=reused)
         return models
 
     # ------------------------------------------------------------------ 3. service
 
     @contextmanager
-    def service(self, models: dict[str, dict[str, Any]]) -> Iterator[Service]:
+    def service(self, models: dict[str, dict[str, Any]]) -> Iterator[LoopbackService]:
         start = self.stage(3, f"serve {len(models)} models on loopback ({self.cfg.transport})")
         folder = self.out / "service"
         with serve(self.repo, folder, self.cfg.transport, models) as service:
@@ -254,36 +197,34 @@ class Experiment:
     # ------------------------------------------------------------------ 4. SAC
 
     def run_spec(
-        self, run: Run, models: dict[str, dict[str, Any]], service: Service | None, size: int
-    ) -> dict[str, Any]:
+        self, run: Run, models: dict[str, dict[str, Any]], service: LoopbackService | None, size: int
+    ) -> SacRunSpec:
         cfg = self.cfg
         model = models.get(run.method)
+        connect: tuple[str, ...]
         if run.method == ORACLE:
-            reward, connect, transport = "env", [], "env"
+            reward, connect, transport = "env", (), "env"
         elif cfg.transport == "zenoh":
-            reward, connect, transport = "zenoh", [service.zenoh_endpoint] if service else [], "zenoh"
+            endpoint = service.zenoh_endpoint if service else None
+            reward, connect, transport = "zenoh", (endpoint,) if endpoint else (), "zenoh"
         else:
-            reward, connect, transport = (service.url if service else ""), [], "http"
+            reward, connect, transport = (service.url if service else ""), (), "http"
         # The transform is part of a learned run's spec (it changes its rewards, so a run made with
         # another one is not reused); the oracle's spec has none: its reward is the env's either way.
         # The model's own transform is in it too: it is the reward when none is asked for.
-        transform = (
-            {}
-            if run.method == ORACLE or model is None
-            else {"reward_transform": cfg.reward_transform, "served_transform": model["reward_transform"]}
-        )
-        return transform | {
-            "env": cfg.env, "task": run.task, "seed": run.seed, "method": run.method,
-            "model": model["name"] if model else None, "version": model["version"] if model else None,
-            "weights_sha256": model["weights_sha256"] if model else None,
-            "reward": reward, "zenoh_connect": connect, "transport": transport,
-            "steps": cfg.rl_steps, "learning_starts": cfg.learning_starts, "train_freq": cfg.train_freq,
-            "gradient_steps": cfg.gradient_steps, "eval_every": cfg.eval_every,
-            "eval_episodes": cfg.eval_episodes, "image_size": model["image_size"] if model else size,
-        }  # fmt: skip
+        learned = run.method != ORACLE and model is not None
+        return SacRunSpec(
+            env=cfg.env, task=run.task, seed=run.seed, method=run.method,
+            model=model["name"] if model else None, version=model["version"] if model else None,
+            weights_sha256=model["weights_sha256"] if model else None,
+            reward=reward, zenoh_connect=connect, transport=transport,
+            steps=cfg.rl_steps, sac=SacOptions.of(cfg), image_size=model["image_size"] if model else size,
+            reward_transform=cfg.reward_transform if learned else None,
+            served_transform=model["reward_transform"] if learned and model else None,
+        )  # fmt: skip
 
     def sac(
-        self, runs: list[Run], models: dict[str, dict[str, Any]], service: Service | None, size: int
+        self, runs: list[Run], models: dict[str, dict[str, Any]], service: LoopbackService | None, size: int
     ) -> None:
         start = self.stage(
             4,
@@ -293,9 +234,8 @@ class Experiment:
         jobs = []
         for run in runs:
             folder = run.folder(self.out)
-            spec = self.run_spec(run, models, service, size)
             shutil.rmtree(folder, ignore_errors=True)  # a half-finished run starts over: SAC has no resume
-            write_json(folder / SPEC, spec)
+            self.run_spec(run, models, service, size).write(folder)
             progress = lambda f=folder: read_progress(f / PROGRESS)  # noqa: E731
             command = [sys.executable, "-m", "dpn.experiment_run", str(folder)]
             # An oracle run makes no service calls: it goes at its own pace, so the ETA groups runs by method.
@@ -320,7 +260,7 @@ class Experiment:
 
         size = int(Dataset.open(data).manifest["image_size"])
         runs = planned_runs(self.plan)
-        todo = [r for r in runs if not run_is_done(r.folder(self.out), self.run_spec(r, models, None, size))]
+        todo = [r for r in runs if not self.run_spec(r, models, None, size).is_done(r.folder(self.out))]
         self.say(f"\nSAC runs: {len(runs)} planned, {len(runs) - len(todo)} already done, {len(todo)} to run")
         needs_service = any(r.method != ORACLE for r in todo) or not all(
             distances_current(r.folder(self.out), models) for r in runs
@@ -360,7 +300,11 @@ def _interrupt(signum: int, frame: Any) -> None:
 
 def main(argv: list[str]) -> int:
     # Defaults per env (pusher and rope: the oracle-tuned SAC settings, docs/results.md); flags override them.
-    cfg = tyro.cli(ExperimentConfig, args=argv, prog="dpn experiment", default=env_defaults(argv))
+    return run_experiment(parse_experiment(argv))
+
+
+def run_experiment(cfg: ExperimentConfig) -> int:
+    """Run the experiment `cfg` describes, as `dpn experiment` does (its exit code)."""
     # `kill` (SIGTERM) stops it as Ctrl-C does: the running jobs and the service are stopped, not
     # orphaned. Background jobs of a non-interactive shell start with SIGINT ignored, so SIGTERM is
     # what schedulers and `timeout` send.

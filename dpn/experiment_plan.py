@@ -21,8 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
+from clients.sac_options import SacOptions
+
 ORACLE = "oracle"
-LEARNED_METHODS = ("dpn", "inverse", "vae", "pixel", "temporal")
 DONE = "done.json"
 SPEC = "spec.json"
 PROGRESS = "progress.txt"
@@ -36,9 +37,12 @@ class UsageError(Exception):
     """Bad input to `dpn experiment`: printed as one line naming the option, exit code 2."""
 
 
-@dataclass
-class ExperimentConfig:
+@dataclass(frozen=True)
+class ExperimentConfig(SacOptions):
     """Collect, train every method, serve them, run SAC on the served rewards and report true distances."""
+
+    # learning_starts, train_freq, gradient_steps, eval_every, eval_episodes: SacOptions', the same for
+    # every method (each env's defaults: dpn/experiment_defaults.py).
 
     env: str = "reacher"
     """Environment name (as `dpn collect --env` and `dpn rl --env` take it)."""
@@ -73,16 +77,6 @@ class ExperimentConfig:
     reward_transform: Literal["paper", "neg-distance"] | None = None
     """SAC's reward for every learned metric: each model's served one (default), or ask for 'paper'
     (-exp(distance)) or 'neg-distance' (-distance); the oracle keeps the env's reward."""
-    learning_starts: int = 100
-    """Random steps before SAC's first update (SB3's default: 100)."""
-    train_freq: int = 1
-    """SAC updates every this many env steps (SB3's default: 1); the same for every method."""
-    gradient_steps: int = 1
-    """Gradient steps per SAC update (SB3's default: 1); the same for every method."""
-    eval_every: int = 1000
-    """Env steps between the deterministic evaluations that make the distance-vs-steps curves."""
-    eval_episodes: int = 4
-    """Deterministic evaluation episodes per evaluation (their final true distance is averaged)."""
     jobs: int = 0
     """Parallel subprocesses (training and SAC runs), one torch thread each (0: the number of cores)."""
     progress_every_s: float = 30.0
@@ -104,7 +98,9 @@ def parse_list(text: str, option: str, cast: Callable[[str], Any] = str) -> list
     return values
 
 
-class Plan(NamedTuple):
+class ExperimentPlan(NamedTuple):
+    """An ExperimentConfig's lists parsed and its defaults resolved: what the stages iterate over."""
+
     methods: list[str]  # learned metrics to train and serve
     tasks: list[int]
     seeds: list[int]
@@ -114,23 +110,25 @@ class Plan(NamedTuple):
     jobs: int
 
 
-def make_plan(cfg: ExperimentConfig) -> Plan:
+def make_plan(cfg: ExperimentConfig) -> ExperimentPlan:
     methods = parse_list(cfg.methods, "--methods")
-    unknown = [m for m in methods if m not in LEARNED_METHODS]
+    from trainer.config import METHOD_NAMES  # the trainer's: one spelling of the method names
+
+    unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
-        raise UsageError(f"--methods: unknown {unknown} (choose from {', '.join(LEARNED_METHODS)})")
+        raise UsageError(f"--methods: unknown {unknown} (choose from {', '.join(METHOD_NAMES)})")
     tasks = parse_list(cfg.tasks, "--tasks", int)
     seeds = parse_list(cfg.seeds, "--seeds", int)
     if any(t < 0 for t in tasks):
         raise UsageError(f"--tasks: task indices are >= 0, got {tasks}")
-    for option in ("rl_steps", "train_freq", "eval_every", "eval_episodes"):
-        if getattr(cfg, option) < 1:
-            raise UsageError(f"--{option.replace('_', '-')}: must be >= 1, got {getattr(cfg, option)}")
-    for option in ("learning_starts", "jobs"):
-        if getattr(cfg, option) < 0:
-            raise UsageError(f"--{option.replace('_', '-')}: must be >= 0, got {getattr(cfg, option)}")
-    if cfg.gradient_steps == 0 or cfg.gradient_steps < -1:  # dpn rl's (and SB3's) rule
-        raise UsageError(f"--gradient-steps: must be >= 1 or -1, got {cfg.gradient_steps}")
+    if cfg.rl_steps < 1:
+        raise UsageError(f"--rl-steps: must be >= 1, got {cfg.rl_steps}")
+    if cfg.jobs < 0:
+        raise UsageError(f"--jobs: must be >= 0, got {cfg.jobs}")
+    try:
+        cfg.check()  # dpn rl's (and SB3's) rules for the SAC options
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
     if cfg.train_steps is not None and cfg.train_steps < 1:
         raise UsageError(f"--train-steps: must be >= 1, got {cfg.train_steps}")
     if cfg.data is not None and not cfg.data.is_dir():
@@ -138,7 +136,9 @@ def make_plan(cfg: ExperimentConfig) -> Plan:
     default_episodes, default_size = PRESET_DATA[cfg.preset]
     jobs = cfg.jobs or os.cpu_count() or 1
     rows = [*methods, ORACLE] if cfg.oracle else list(methods)
-    return Plan(methods, tasks, seeds, rows, cfg.episodes or default_episodes, cfg.size or default_size, jobs)
+    return ExperimentPlan(
+        methods, tasks, seeds, rows, cfg.episodes or default_episodes, cfg.size or default_size, jobs
+    )
 
 
 class Run(NamedTuple):
@@ -156,22 +156,9 @@ class Run(NamedTuple):
         return out / "runs" / self.method / f"task{self.task}" / f"seed{self.seed}"
 
 
-def planned_runs(plan: Plan) -> list[Run]:
+def planned_runs(plan: ExperimentPlan) -> list[Run]:
     """Seeds outermost, methods innermost: partial results compare every method on the same runs."""
     return [Run(m, t, s) for s in plan.seeds for t in plan.tasks for m in plan.rows]
-
-
-def run_is_done(folder: Path, spec: dict[str, Any]) -> bool:
-    """A run counts as done when its marker holds the same spec (the transport aside: same rewards)."""
-    try:
-        done = json.loads((folder / DONE).read_text())
-    except (OSError, json.JSONDecodeError):
-        return False
-    return bool(_without_transport(done.get("spec", {})) == _without_transport(spec))
-
-
-def _without_transport(spec: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in spec.items() if k not in ("transport", "reward", "zenoh_connect")}
 
 
 def write_json(path: Path, value: Any) -> None:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from dpn.experiment_plan import DONE, ORACLE, ExperimentConfig, Plan, Run, write_json
+from dpn.experiment_plan import DONE, ORACLE, ExperimentConfig, ExperimentPlan, Run, write_json
 
 TABLE_COLUMN = "final true distance (m)"
 DISTRACTOR_COLUMN = "distractor moved (m)"
@@ -147,7 +147,7 @@ def floor_cell(model: Mapping[str, Any] | None) -> str:
 
 
 def markdown(
-    cfg: ExperimentConfig, plan: Plan, models: Mapping[str, Mapping[str, Any]], summary: Mapping[str, Any],
+    cfg: ExperimentConfig, plan: ExperimentPlan, models: Mapping[str, Mapping[str, Any]], summary: Mapping[str, Any],
     timings: Mapping[str, Any], dataset: Mapping[str, Any], records: Sequence[Mapping[str, Any]],
 ) -> str:  # fmt: skip
     used: dict[str, list[str]] = {}
@@ -266,7 +266,7 @@ def _history(path: Path) -> list[Any]:
 
 
 def write_report(
-    out: Path, cfg: ExperimentConfig, plan: Plan, models: Mapping[str, Mapping[str, Any]],
+    out: Path, cfg: ExperimentConfig, plan: ExperimentPlan, models: Mapping[str, Mapping[str, Any]],
     runs: Sequence[Run], timings: Mapping[str, Any], data: Path,
 ) -> list[Path]:  # fmt: skip
     from sim.dataset import Dataset

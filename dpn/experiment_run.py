@@ -1,8 +1,8 @@
 """One SAC run of `dpn experiment`, as a subprocess: `python -m dpn.experiment_run RUN_FOLDER`.
 
-Reads RUN_FOLDER/spec.json, trains SAC with `clients.sac.train` (the same code as `dpn rl`, which
-writes train.csv, eval.csv and result.json there; the spec's update schedule and reward transform are
-its flags) and adds what the experiment needs on top: progress for the ETA, a rollout of the
+Reads RUN_FOLDER/spec.json (dpn.sac_run_spec.SacRunSpec), trains SAC with `clients.sac.train` (the
+same code as `dpn rl`, which writes train.csv, eval.csv and result.json there; the spec's update
+schedule and reward transform are its flags) and adds what the experiment needs on top: progress for the ETA, a rollout of the
 final policy (trajectory.npz: its frames, the goal image and the true distance at every step, for the
 metric-along-trajectory plot), and finally done.json, the marker a resumed experiment trusts.
 """
@@ -18,6 +18,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from dpn.experiment_plan import DONE, PROGRESS, SPEC, write_json
+from dpn.sac_run_spec import SacRunSpec, SpecError
 
 DISTRACTOR_KEY = "final_distractor_displacement"  # clients.sac's result key (pusher; None elsewhere)
 ROLLOUT_SEED_OFFSET = 20_000  # away from the training (seed) and evaluation (seed + 10000) env seeds
@@ -77,41 +78,20 @@ class FinalRollout(BaseCallback):
 
 
 def run(folder: Path) -> dict[str, Any]:
-    import json
+    from clients.sac import train
 
-    from clients.sac import Config, train
-
-    spec = json.loads((folder / SPEC).read_text())
+    spec = SacRunSpec.read(folder)
     (folder / DONE).unlink(missing_ok=True)
-    config = Config(
-        env=spec["env"],
-        task=spec["task"],
-        reward=spec["reward"],
-        model=spec["model"],
-        version=spec["version"],
-        steps=spec["steps"],
-        seed=spec["seed"],
-        learning_starts=spec["learning_starts"],
-        train_freq=spec["train_freq"],
-        gradient_steps=spec["gradient_steps"],
-        reward_transform=spec.get("reward_transform"),
-        eval_every=spec["eval_every"],
-        eval_episodes=spec["eval_episodes"],
-        zenoh_connect=list(spec["zenoh_connect"]),
-        torch_threads=1,
-        out=folder,
-    )
+    rollout_seed = spec.seed + ROLLOUT_SEED_OFFSET
     callbacks = [
         Progress(folder / PROGRESS),
-        FinalRollout(
-            spec["env"], spec["task"], spec["image_size"], spec["seed"] + ROLLOUT_SEED_OFFSET,
-            folder / "trajectory.npz",
-        ),
-    ]  # fmt: skip
-    result = train(config, callbacks)
+        FinalRollout(spec.env, spec.task, spec.image_size, rollout_seed, folder / "trajectory.npz"),
+    ]
+    result = train(spec.sac_config(folder), callbacks)
     keys = ("final_goal_distance", "final_goal_distance_std", "steps", "seconds", "reward_transform")
     summary = {k: result[k] for k in keys} | {DISTRACTOR_KEY: result.get(DISTRACTOR_KEY)}
-    write_json(folder / DONE, {"spec": spec, "result": {**summary, "model_version": result["model_version"]}})
+    record = {"spec": spec.to_dict(), "result": {**summary, "model_version": result["model_version"]}}
+    write_json(folder / DONE, record)
     return result
 
 
@@ -120,7 +100,11 @@ def main(argv: list[str]) -> int:
         print(f"usage: python -m dpn.experiment_run RUN_FOLDER (holding {SPEC})", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    result = run(Path(argv[0]))
+    try:
+        result = run(Path(argv[0]))
+    except SpecError as exc:  # a spec.json this version did not write: say which key, not a KeyError
+        print(f"dpn.experiment_run: error: {exc}", file=sys.stderr)
+        return 2
     print(f"final true goal distance {result['final_goal_distance']:.4f} m after {result['steps']} steps")
     return 0
 

@@ -26,7 +26,9 @@ class StageError(Exception):
     """A stage could not finish (a subprocess failed, the service did not start); exit code 1."""
 
 
-class Service(NamedTuple):
+class LoopbackService(NamedTuple):
+    """The `dpn serve` an experiment started on loopback: its HTTP URL and Zenoh endpoint."""
+
     url: str
     zenoh_endpoint: str | None
 
@@ -52,7 +54,7 @@ def served_versions(models: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[s
 @contextmanager
 def serve(
     repo: Path, folder: Path, transport: str, models: Mapping[str, Mapping[str, Any]]
-) -> Iterator[Service]:
+) -> Iterator[LoopbackService]:
     """Run `dpn serve` until the block ends; yields once it is ready and serves exactly `models`."""
     import httpx
 
@@ -93,7 +95,7 @@ def serve(
                 active = client.model_info(method).active
                 if active != model["version"]:
                     raise StageError(f"the service serves {method} version {active}, not {model['version']}")
-        yield Service(url, endpoint)
+        yield LoopbackService(url, endpoint)
     finally:
         process.terminate()
         try:
@@ -102,7 +104,9 @@ def serve(
             process.kill()
 
 
-def register_goals(service: Service, env: str, tasks: Sequence[int], sizes: Sequence[int]) -> list[str]:
+def register_goals(
+    service: LoopbackService, env: str, tasks: Sequence[int], sizes: Sequence[int]
+) -> list[str]:
     """PUT each task's goal image (the env's `goal_image()`) at every served image size."""
     from clients.envs import register_goal
     from clients.http_client import RewardClient
@@ -119,7 +123,7 @@ def distances_current(folder: Path, models: Mapping[str, Mapping[str, Any]]) -> 
 
 
 def measure_rollouts(
-    service: Service, models: Mapping[str, Mapping[str, Any]], runs: Sequence[Run], out: Path
+    service: LoopbackService, models: Mapping[str, Mapping[str, Any]], runs: Sequence[Run], out: Path
 ) -> int:
     """Every served metric's distance to the goal along each run's final-policy rollout; returns how many."""
     import numpy as np

@@ -1,4 +1,4 @@
-"""runs/ablation.jsonl -> the Markdown ablation table of docs/method.md (one row per run)."""
+"""runs/ablation.jsonl -> the Markdown ablation table of docs/ablations/elbow_trap.md (one row per run)."""
 
 from __future__ import annotations
 

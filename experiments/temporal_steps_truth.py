@@ -15,7 +15,7 @@ from scipy.stats import spearmanr
 from metric.checkpoint import load_version, read_manifest
 from metric.reward import distance
 from sim.dataset import Dataset
-from trainer.metric_scores import embed
+from trainer.rank_scores import embed
 
 torch.set_num_threads(1)
 

@@ -1,4 +1,4 @@
-"""The toy chain of docs/method.md, "Temporal distance": Spearman of the trained distance with the step
+"""The toy chain of docs/ablations/temporal.md, "A toy chain": Spearman of the trained distance with the step
 count, over all pairs and over pairs farther apart than an episode. Usage: KEY=VALUE overrides of the
 tiny preset, e.g. `python experiments/temporal_toy.py temporal_expectile=0.5`."""
 

@@ -10,7 +10,6 @@ Loading verifies the hash, the architecture and the weights' shapes, and refuses
 from __future__ import annotations
 
 import fcntl
-import hashlib
 import json
 import logging
 import os
@@ -26,6 +25,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from metric.digest import sha256_file
 from metric.encoder import EncoderConfig, build_encoder
 from metric.reward import EXPORT_TRANSFORM, HUBER_DELTA, Reduction, RewardTransform
 
@@ -79,14 +79,6 @@ class LoadedModel(NamedTuple):
     encoder: nn.Module
     manifest: Manifest
     path: Path
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(1 << 20):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def list_models(repo: Path) -> list[str]:

@@ -17,17 +17,18 @@ from starlette.exceptions import HTTPException
 
 from metric.malloc import keep_freed_memory
 from metric.wire import WireError
-from service.api import embed, goals, health, models, reward
-from service.api.deps import Service, error_message
+from metric.zenoh_config import endpoint_host, is_loopback
+from service.api import embed, goals, health, inspect, models, reward
+from service.api.deps import ServiceState, error_message
 from service.api.openapi import http_error, settings_aware_openapi
 from service.batcher import Batcher
 from service.errors import ServiceError
 from service.goals import GoalStore
 from service.inference import Inference
-from service.metrics import Metrics
 from service.middleware import BodyLimit, RequestMetrics
 from service.registry import Registry
 from service.settings import Settings
+from service.telemetry import Metrics
 
 log = logging.getLogger("dpn.service")
 
@@ -41,7 +42,7 @@ def goal_count(goals: GoalStore) -> float:
         return math.nan
 
 
-def build_service(settings: Settings) -> tuple[Service, Batcher]:
+def build_service(settings: Settings) -> tuple[ServiceState, Batcher]:
     metrics = Metrics()
     goal_store = GoalStore(settings.goals_db)
     metrics.goals.set_function(partial(goal_count, goal_store))
@@ -49,11 +50,30 @@ def build_service(settings: Settings) -> tuple[Service, Batcher]:
     batcher = Batcher(settings.max_batch, settings.max_delay_ms, metrics, settings.max_queue_images)
     registry.on_model_thread = batcher.run
     inference = Inference(registry, batcher, goal_store, settings.max_batch)
-    return Service(settings, metrics, goal_store, registry, inference), batcher
+    return ServiceState(settings, metrics, goal_store, registry, inference), batcher
+
+
+def decide_goal_writes(settings: Settings) -> Settings:
+    """`admin_goal_writes` left unset is on where the service listens beyond loopback (logged), else off."""
+    if settings.admin_goal_writes is not None:
+        return settings
+    exposed = [] if is_loopback(settings.host) else [f"HTTP on {settings.host}"]
+    if settings.zenoh:
+        exposed += [f"zenoh on {e}" for e in settings.zenoh_listen if not is_loopback(endpoint_host(e))]
+    if exposed:
+        refused = "" if settings.admin_token else "; DPN_ADMIN_TOKEN is unset, so every goal write is refused"
+        log.info(
+            "goal writes need the admin token: the service listens beyond loopback (%s), which makes "
+            "admin_goal_writes the default (--admin-goal-writes False to keep them open)%s",
+            ", ".join(exposed),
+            refused,
+        )
+    return settings.model_copy(update={"admin_goal_writes": bool(exposed)})
 
 
 def create_app(settings: Settings) -> FastAPI:
     """The service as an ASGI app; its lifespan starts and stops the background parts."""
+    settings = decide_goal_writes(settings)
     service, batcher = build_service(settings)
 
     @asynccontextmanager
@@ -88,9 +108,14 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.state.service = service
     app.state.batcher = batcher
-    for module in (embed, reward, goals, models):
+    for module in (embed, reward, goals, models, inspect):
         app.include_router(module.router, prefix="/v1")
+    app.include_router(inspect.frames_router(settings), prefix="/v1")
     app.include_router(health.router)
+    if settings.ui:
+        from service.ui import mount_console  # the /ui pages, their assets and their CSP header
+
+        mount_console(app)
     app.openapi = settings_aware_openapi(app, settings)  # type: ignore[method-assign]
     app.add_exception_handler(HTTPException, http_error)
 

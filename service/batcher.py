@@ -32,8 +32,8 @@ from typing import Any, NamedTuple, TypeVar
 import numpy as np
 
 from service.errors import ServiceError
-from service.metrics import Metrics
 from service.registry import ServedVersion
+from service.telemetry import Metrics
 
 log = logging.getLogger("dpn.service")
 

@@ -9,7 +9,7 @@ import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.metrics import Metrics
+from service.telemetry import Metrics
 
 # A declared body this far past the limit is not worth receiving: the 413 closes the connection.
 # Below it, the server discards the rest as it arrives (holding none of it), so the client can
@@ -17,7 +17,7 @@ from service.metrics import Metrics
 CLOSE_BEYOND = 8 << 20
 
 # Requests that queue for a forward pass: bounded in number, so a flood costs refusals, not memory.
-INFERENCE_PATHS = frozenset({"/v1/embed", "/v1/reward"})
+INFERENCE_PATHS = frozenset({"/v1/embed", "/v1/reward", "/v1/points"})
 
 
 async def _send_json(
@@ -110,6 +110,8 @@ FIXED_PATHS = {
     "/v1/reward",
     "/v1/goals",
     "/v1/models",
+    "/v1/points",
+    "/v1/frames",
     "/healthz",
     "/readyz",
     "/metrics",
@@ -129,6 +131,10 @@ def endpoint_label(path: str) -> str:
         return "/v1/models/{name}"
     if len(parts) == 4 and parts[:2] == ["v1", "models"] and parts[3] == "activate":
         return "/v1/models/{name}/activate"
+    if len(parts) == 3 and parts[:2] == ["v1", "frames"]:
+        return "/v1/frames/{index}"
+    if parts[0] == "ui":  # the console's pages and assets: one label, whatever the page
+        return "/ui"
     return "unmatched"
 
 

@@ -34,10 +34,10 @@ from metric.checkpoint import (
 from service.echo import echo
 from service.errors import ServiceError
 from service.goals import GoalStore
-from service.metrics import Metrics
 from service.model_state import ModelState
 from service.served import ServedVersion, bf16_probe_images, pick_device
 from service.settings import Settings
+from service.telemetry import Metrics
 
 __all__ = ["ModelState", "Registry", "ServedVersion", "bf16_probe_images"]
 

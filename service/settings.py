@@ -6,8 +6,10 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tyro
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from metric.zenoh_config import MULTICAST_SCOUTING, ZenohTLS
 
 CommaList = Annotated[list[str], NoDecode]
 
@@ -62,8 +64,8 @@ class Settings(BaseSettings):
     """SQLite file holding the registered goal images."""
     admin_token: Annotated[SecretStr | None, tyro.conf.Suppress] = None
     """Bearer token for admin calls; only from DPN_ADMIN_TOKEN (never argv, which `ps` shows). Unset: admin calls are refused."""
-    admin_goal_writes: bool = False
-    """Whether PUT/DELETE of goals also need the admin token."""
+    admin_goal_writes: bool | None = None
+    """Whether PUT/DELETE of goals (HTTP and Zenoh) also need the admin token: set it (True) for shared deployments. Unset (None): on when the service listens beyond loopback (--host, or a --zenoh-listen endpoint, not on 127.0.0.1/localhost/::1), off otherwise; the service logs which."""
     zenoh: bool = True
     """Serve the Zenoh queryables too."""
     zenoh_mode: Literal["peer", "client", "router"] = "peer"
@@ -72,10 +74,17 @@ class Settings(BaseSettings):
     """Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
     zenoh_connect: CommaList = Field(default_factory=list)
     """Zenoh endpoints to connect to."""
-    zenoh_scouting: bool = True
-    """Zenoh multicast scouting (turn off where multicast is unwanted, and in tests)."""
+    zenoh_scouting: bool = MULTICAST_SCOUTING
+    """Zenoh multicast scouting (off: talk to the endpoints named; on: find peers on a LAN)."""
     zenoh_config: Path | None = None
     """Optional Zenoh JSON5 config file; the flags above override it."""
+    # Mutual TLS on every Zenoh link, mapped onto Zenoh's own TLS settings by metric.zenoh_config.ZenohTLS.
+    zenoh_tls_ca: Path | None = None
+    """CA certificate (PEM) for mutual TLS: with the two below, every Zenoh endpoint must be tls/<host>:<port> and the other side must show a certificate this CA signed."""
+    zenoh_tls_cert: Path | None = None
+    """The service's certificate (PEM), signed by that CA; its common name is its identity for a router's access control (deploy/zenoh-router-acl.json5)."""
+    zenoh_tls_key: Annotated[Path | None, Field(validate_default=True)] = None
+    """The private key (PEM) of the certificate; only the service's user should read it."""
     namespace: str = "dpn"
     """Zenoh key prefix: <namespace>/embed, /reward, /models and /goals/{put,get,list,delete}."""
     zenoh_workers: int = Field(default=8, ge=1)
@@ -86,6 +95,10 @@ class Settings(BaseSettings):
     """torch intra-op threads (0: torch's default)."""
     keep_freed_memory: bool = True
     """glibc: reuse freed activation memory instead of returning it to the kernel (metric/malloc.py)."""
+    ui: bool = True
+    """Serve the browser console at /ui (--no-ui: off, /ui is a 404); it uses only the /v1 API."""
+    inspect_data: Path | None = None
+    """Dataset folder (dpn collect) whose held-out frames GET /v1/frames serves to the console's Inspect page."""
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     """Log level of the service and uvicorn."""
 
@@ -93,6 +106,16 @@ class Settings(BaseSettings):
     @classmethod
     def _split_lists(cls, value: Any) -> Any:
         return _split(value)
+
+    @field_validator("zenoh_tls_key")
+    @classmethod
+    def _check_tls(cls, key: Path | None, info: ValidationInfo) -> Path | None:
+        ZenohTLS.from_flags(info.data.get("zenoh_tls_ca"), info.data.get("zenoh_tls_cert"), key)
+        return key
+
+    def zenoh_tls(self) -> ZenohTLS | None:
+        """The three TLS settings as one, or None without TLS."""
+        return ZenohTLS.from_flags(self.zenoh_tls_ca, self.zenoh_tls_cert, self.zenoh_tls_key)
 
     @field_validator("namespace")
     @classmethod

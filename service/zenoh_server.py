@@ -33,14 +33,14 @@ from metric.wire import (
     encode_attachment,
     encode_frames,
 )
-from metric.zenoh_config import zenoh_config
+from metric.zenoh_config import unreachable_warning, zenoh_config
 from service import goal_ops
 from service.errors import ServiceError
 from service.goal_ops import check_token
 from service.inference import Inference
-from service.metrics import Metrics
 from service.registry import Registry
 from service.settings import Settings
+from service.telemetry import Metrics
 
 log = logging.getLogger("dpn.service")
 
@@ -97,14 +97,21 @@ class ZenohServer:
         self._inline_forward = settings.inline_forward and torch.get_num_threads() == 1
 
     def start(self) -> None:
-        config = zenoh_config(
-            self.settings.zenoh_mode,
+        flags = (
             self.settings.zenoh_listen,
             self.settings.zenoh_connect,
             self.settings.zenoh_scouting,
             self.settings.zenoh_config,
         )
+        # Scouting is off by default: a user on a LAN who relied on it must hear why nobody answers.
+        warning = unreachable_warning(*flags)
+        if warning is not None:
+            log.warning("%s (--zenoh-listen, --zenoh-connect, --zenoh-scouting)", warning)
+        tls = self.settings.zenoh_tls()
+        config = zenoh_config(self.settings.zenoh_mode, *flags, tls)
         self.session = session = zenoh.open(config)
+        if tls is not None:
+            log.info("zenoh: mutual TLS on every link (certificate %s, CA %s)", tls.cert, tls.ca)
         handlers: dict[str, Callable[[zenoh.Query], tuple[bytes, str, dict[str, Any] | None]]] = {
             "embed": self._embed,
             "reward": self._reward,

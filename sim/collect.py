@@ -30,7 +30,14 @@ import tyro
 from tqdm import tqdm
 
 import sim  # registers the envs
-from sim.dataset import MANIFEST, DatasetError, DatasetWriter, ShardInfo, write_shard
+from sim.dataset import (
+    DatasetError,
+    DatasetWriter,
+    ShardInfo,
+    check_overwrite,
+    check_size_flag,
+    write_shard,
+)
 from sim.gym_env import MAX_ATTEMPTS, PREFIX, EpisodeEnded, GymSource, GymSpec, parse_env_kwargs
 
 SEEDING = "episode i: SeedSequence([seed, i]).spawn(2) -> (reset seed, action generator)"
@@ -230,12 +237,8 @@ def _validate(cfg: CollectConfig) -> None:
     ):
         if value < low:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
-    if not 16 <= cfg.size <= 128:
-        raise ValueError(f"--size must be in [16, 128], got {cfg.size}")
-    out = cfg.out.resolve()
-    # --overwrite replaces a dataset; refusing other folders keeps a typo such as `--out .` harmless.
-    if cfg.overwrite and out.is_dir() and any(out.iterdir()) and not (out / MANIFEST).is_file():
-        raise DatasetError(f"{out}: not a dataset folder (no {MANIFEST}), refusing to overwrite it")
+    check_size_flag(cfg.size)
+    check_overwrite(cfg.out.resolve(), cfg.overwrite)
 
 
 def collect(cfg: CollectConfig) -> dict[str, Any]:

@@ -12,7 +12,6 @@ refused `--out` never loses a dataset that was already there.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -26,12 +25,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from metric.digest import sha256_file
+
 FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
 REQUIRED_ARRAYS = {"images": "uint8", "actions": "float32", "states": "float32"}
 # Evaluation needs true positions; training does not, so a dataset without them (a gym env without
 # --true-pos, imported episodes without true_pos files) is still a dataset.
 OPTIONAL_ARRAYS = {"true_pos": "float32"}
+MIN_IMAGE_SIZE, MAX_IMAGE_SIZE = 16, 128  # frame sides (pixels) the envs render and datasets hold
 
 
 class DatasetError(Exception):
@@ -43,14 +45,6 @@ class ShardInfo:
     file: str
     episodes: int
     sha256: str
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _check_arrays(arrays: Mapping[str, np.ndarray]) -> int:
@@ -80,6 +74,18 @@ def write_shard(directory: Path, index: int, arrays: Mapping[str, np.ndarray]) -
             with zf.open(member, "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, np.ascontiguousarray(arrays[key]), allow_pickle=False)
     return ShardInfo(file=name, episodes=episodes, sha256=sha256_file(path))
+
+
+def check_size_flag(size: int) -> None:
+    """`--size` of `dpn collect` and `dpn import`: a ValueError naming the flag and the range."""
+    if not MIN_IMAGE_SIZE <= size <= MAX_IMAGE_SIZE:
+        raise ValueError(f"--size must be in [{MIN_IMAGE_SIZE}, {MAX_IMAGE_SIZE}], got {size}")
+
+
+def check_overwrite(out: Path, overwrite: bool) -> None:
+    """`--overwrite` replaces a dataset; refusing other folders keeps a typo such as `--out .` harmless."""
+    if overwrite and out.is_dir() and any(out.iterdir()) and not (out / MANIFEST).is_file():
+        raise DatasetError(f"{out}: not a dataset folder (no {MANIFEST}), refusing to overwrite it")
 
 
 class DatasetWriter:

@@ -88,10 +88,10 @@ def load_function(ref: str, flag: str) -> Callable[..., Any]:
 def _render_kwargs(spec: GymSpec) -> dict[str, Any]:
     kwargs: dict[str, Any] = {"width": spec.size, "height": spec.size}
     if spec.camera is not None:
-        camera = spec.camera
-        kwargs["camera_id" if camera.lstrip("-").isdigit() else "camera_name"] = (
-            int(camera) if camera.lstrip("-").isdigit() else camera
-        )
+        if spec.camera.lstrip("-").isdigit():
+            kwargs["camera_id"] = int(spec.camera)
+        else:
+            kwargs["camera_name"] = spec.camera
     return kwargs
 
 
@@ -124,8 +124,12 @@ def make_gym_env(spec: GymSpec) -> tuple[gymnasium.Env[Any, Any], dict[str, Any]
             continue
         except Exception as exc:
             raise GymEnvError(f"--env gym:{spec.env_id}: gymnasium.make failed ({_short(exc)})") from None
-        _check_spaces(spec, env)
-        _check_camera(spec, env)
+        try:
+            _check_spaces(spec, env)
+            _check_camera(spec, env)
+        except GymEnvError:
+            env.close()
+            raise
         # gymnasium's MuJoCo renderer aims its free camera at the median of the geoms as they stand at
         # its first render: one render at a fixed reset gives every process (and dpn rl) one camera.
         env.reset(seed=0)
@@ -138,16 +142,13 @@ def make_gym_env(spec: GymSpec) -> tuple[gymnasium.Env[Any, Any], dict[str, Any]
 def _check_spaces(spec: GymSpec, env: gymnasium.Env[Any, Any]) -> None:
     modes = env.metadata.get("render_modes") or []
     if "rgb_array" not in modes:
-        env.close()
         raise GymEnvError(
             f"--env gym:{spec.env_id}: does not render rgb_array frames (render modes: {modes})"
         )
     space = env.action_space
     if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-        env.close()
         raise GymEnvError(f"--env gym:{spec.env_id}: needs a 1-D Box action space, has {space}")
     if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-        env.close()
         raise GymEnvError(
             f"--env gym:{spec.env_id}: its action space is unbounded, uniform actions need bounds"
         )
@@ -165,7 +166,6 @@ def _check_camera(spec: GymSpec, env: gymnasium.Env[Any, Any]) -> None:
     names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
     by_id = spec.camera.lstrip("-").isdigit()
     if not (-1 <= int(spec.camera) < model.ncam if by_id else spec.camera in names):
-        env.close()
         have = f"cameras {names} (ids 0..{model.ncam - 1})" if names else "no cameras of its own"
         raise GymEnvError(
             f"--camera {spec.camera[:100]}: gym:{spec.env_id} has {have}; -1 is the free camera"

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import tyro
 
-from sim.dataset import MANIFEST, DatasetError, DatasetWriter, write_shard
+from sim.dataset import DatasetError, DatasetWriter, check_overwrite, check_size_flag, write_shard
 from sim.gym_env import RESIZE, scale_actions
 from sim.recorded import Recorded, RecordingError, read_episode
 
@@ -176,11 +176,9 @@ def import_folder(cfg: ImportConfig) -> dict[str, Any]:
         raise ValueError(f"--shard-episodes must be >= 1, got {cfg.shard_episodes}")
     if cfg.length is not None and cfg.length < 1:
         raise ValueError(f"--length must be >= 1, got {cfg.length}")
-    if not 16 <= cfg.size <= 128:
-        raise ValueError(f"--size must be in [16, 128], got {cfg.size}")
+    check_size_flag(cfg.size)
     out = (Path("data") / src.resolve().name if cfg.out is None else cfg.out).resolve()
-    if cfg.overwrite and out.is_dir() and any(out.iterdir()) and not (out / MANIFEST).is_file():
-        raise DatasetError(f"{out}: not a dataset folder (no {MANIFEST}), refusing to overwrite it")
+    check_overwrite(out, cfg.overwrite)
     meta = read_meta(src)
     folders = sorted(p for p in src.iterdir() if p.is_dir() and not p.name.startswith("."))
     strays = sorted(p.name for p in src.iterdir() if p.is_file() and p.name != META)

@@ -8,19 +8,14 @@ images, as DPN's planner needs), and no arm links cover the objects. See docs/en
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
-
 from pathlib import Path
 from typing import Any, ClassVar, Literal, NamedTuple
 
 import mujoco
 import numpy as np
 import numpy.typing as npt
-from gymnasium import spaces
 
-from sim.mujoco_env import Array, Frame, MujocoEnv, check_task
+from sim.mujoco_env import Array, MujocoEnv
 
 XML_PATH = Path(__file__).with_name("assets") / "pusher.xml"
 VIEW = 0.4  # metres across the image (the orthographic camera's fovy)
@@ -75,7 +70,8 @@ def _joint_addr(model: mujoco.MjModel, *names: str) -> npt.NDArray[np.intp]:
 
 class PusherEnv(MujocoEnv):
     """Top-down pushing. Observation: the pusher's `[x, y, vx, vy]`, then the target's and the
-    distractor's `(x, y)`; action: the pusher's velocity in [-1, 1]².
+    distractor's `(x, y)`; action: the pusher's velocity in [-1, 1]²; `state()`: (qpos, qvel), float32
+    [16], qpos being the pusher's x, y, then x, y, yaw of the target and of the distractor.
 
     Args:
         task: index into `TASKS`, or None for random object, pusher and goal positions per reset.
@@ -88,6 +84,10 @@ class PusherEnv(MujocoEnv):
     """
 
     TRUE_POS_NAMES: ClassVar[tuple[str, ...]] = ("target", "distractor")
+    NUM_TASKS: ClassVar[int] = len(TASKS)
+    OBS_HIGH: ClassVar[Array] = np.array(
+        [PUSHER_RANGE, PUSHER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED, *[OBJECT_RANGE] * 4], dtype=np.float32
+    )
 
     def __init__(
         self,
@@ -97,11 +97,11 @@ class PusherEnv(MujocoEnv):
         frame_skip: int = 20,
         goal_pose: GoalPose = "push",
     ) -> None:
-        self.task = check_task(task, NUM_TASKS)
+        model = mujoco.MjModel.from_xml_path(str(XML_PATH))
+        super().__init__(model, task, image_size, render_mode, frame_skip)
         if goal_pose not in ("push", "corner"):
             raise ValueError(f"goal_pose must be 'push' or 'corner', got {goal_pose!r}")
         self.goal_pose = goal_pose
-        super().__init__(mujoco.MjModel.from_xml_path(str(XML_PATH)), image_size, render_mode, frame_skip)
         m = self.model
         self._pusher = _joint_addr(m, "pusher_x", "pusher_y")
         self._target = _joint_addr(m, "target_x", "target_y")
@@ -113,13 +113,6 @@ class PusherEnv(MujocoEnv):
         self._goal = np.zeros(2)
         self._distractor_start = np.zeros(3)
         self._target_start = np.zeros(2)
-        self._goal_cache: tuple[tuple[float, ...], Frame] | None = None
-
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        high = np.array(
-            [PUSHER_RANGE, PUSHER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED, *[OBJECT_RANGE] * 4], dtype=np.float32
-        )
-        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
 
     @property
     def goal(self) -> Array:
@@ -137,11 +130,6 @@ class PusherEnv(MujocoEnv):
     def distractor(self) -> Array:
         """Distractor centre (x, y) in metres."""
         return self.data.qpos[self._distractor[:2]].astype(np.float32)
-
-    def state(self) -> Array:
-        """Full physical state: (qpos, qvel), float32 [16]; qpos is pusher x, y, then x, y, yaw of
-        the target and of the distractor."""
-        return np.concatenate([self.data.qpos, self.data.qvel]).astype(np.float32)
 
     def true_positions(self) -> Array:
         """float32 [2, 2]: the target object's and the distractor's centres (TRUE_POS_NAMES)."""
@@ -164,10 +152,7 @@ class PusherEnv(MujocoEnv):
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Array, dict[str, Any]]:
-        self._reset_rng(seed, options)
+    def _start_episode(self) -> None:
         if self.task is None:
             pusher, target, distractor, yaw, goal = self._random_layout()
         else:
@@ -181,29 +166,19 @@ class PusherEnv(MujocoEnv):
         self._distractor_start = self.data.qpos[self._distractor].copy()
         self._target_start = self.data.qpos[self._target].copy()
         mujoco.mj_forward(self.model, self.data)
-        return self._obs(), self._info()
 
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
-        self.data.ctrl[:] = np.clip(action, -1.0, 1.0)
-        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
-        mujoco.mj_forward(self.model, self.data)  # positions-derived quantities describe this state
-        info = self._info()
-        reward = -(info["goal_distance"] + EFFECTOR_WEIGHT * info["pusher_goal_distance"])
-        return self._obs(), reward, False, False, info
+    def _reward(self, info: dict[str, Any]) -> float:
+        return -(info["goal_distance"] + EFFECTOR_WEIGHT * info["pusher_goal_distance"])
 
-    def goal_image(self) -> Frame:
-        """The target object at its goal, the distractor where it started and the pusher at
-        `goal_pusher()`: the last frame of a push that reached the goal (or parked in a corner)."""
-        key = (*self._goal, *self._distractor_start, *self._target_start)
-        if self._goal_cache is None or self._goal_cache[0] != key:
-            goal = self.goal_data
-            mujoco.mj_resetData(self.model, goal)
-            goal.qpos[self._pusher] = self.goal_pusher()
-            goal.qpos[self._target] = self._goal
-            goal.qpos[self._distractor] = self._distractor_start
-            mujoco.mj_forward(self.model, goal)
-            self._goal_cache = (key, self.render_data(goal))
-        return self._goal_cache[1].copy()
+    def _goal_key(self) -> tuple[float, ...]:
+        return (*self._goal, *self._distractor_start, *self._target_start)
+
+    def _pose_goal(self, goal: mujoco.MjData) -> None:
+        """The goal image: the target object at its goal, the distractor where it started and the pusher
+        at `goal_pusher()`, the last frame of a push that reached the goal (or parked in a corner)."""
+        goal.qpos[self._pusher] = self.goal_pusher()
+        goal.qpos[self._target] = self._goal
+        goal.qpos[self._distractor] = self._distractor_start
 
     def push_direction(self) -> npt.NDArray[np.float64]:
         """The axis (a unit vector along x or y) of the last, longer leg of `push_demo`'s push.

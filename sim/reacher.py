@@ -8,19 +8,14 @@ See docs/envs.md for the geometry, the tasks and measured numbers.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
-
 from pathlib import Path
 from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
 import numpy.typing as npt
-from gymnasium import spaces
 
-from sim.mujoco_env import Array, Frame, MujocoEnv, check_task
+from sim.mujoco_env import Array, MujocoEnv
 
 XML_PATH = Path(__file__).with_name("assets") / "reacher.xml"
 UPPER_ARM = 0.08  # shoulder -> elbow (m); must match the XML, checked at construction
@@ -83,7 +78,8 @@ def inverse_kinematics(target: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 
 class ReacherEnv(MujocoEnv):
-    """Planar reacher. Observation `[cos q0, cos q1, sin q0, sin q1, qd0, qd1]`, action: torques in [-1, 1].
+    """Planar reacher. Observation `[cos q0, cos q1, sin q0, sin q1, qd0, qd1]`, action: torques in [-1, 1],
+    `state()`: (qpos, qvel), float32 [4].
 
     Args:
         task: index of a fixed target in `TASK_TARGETS`, or None for a new random target per reset.
@@ -93,6 +89,10 @@ class ReacherEnv(MujocoEnv):
     """
 
     TRUE_POS_NAMES: ClassVar[tuple[str, ...]] = ("fingertip",)
+    NUM_TASKS: ClassVar[int] = len(TASK_TARGETS)
+    # Damping caps joint speed at gear/damping = 4 rad/s under full torque; the bound leaves
+    # margin for coupling transients, and observations are clipped to it so they always lie in it.
+    OBS_HIGH: ClassVar[Array] = np.array([1, 1, 1, 1, MAX_JOINT_SPEED, MAX_JOINT_SPEED], dtype=np.float32)
 
     def __init__(
         self,
@@ -101,28 +101,17 @@ class ReacherEnv(MujocoEnv):
         render_mode: str | None = "rgb_array",
         frame_skip: int = 10,
     ) -> None:
-        self.task = check_task(task, NUM_TASKS)
-        super().__init__(mujoco.MjModel.from_xml_path(str(XML_PATH)), image_size, render_mode, frame_skip)
+        model = mujoco.MjModel.from_xml_path(str(XML_PATH))
+        super().__init__(model, task, image_size, render_mode, frame_skip)
         self._fingertip_site = self.model.site("fingertip").id
         links = (self.model.body("forearm").pos[0], self.model.body("fingertip").pos[0])
         if not np.allclose(links, (UPPER_ARM, FOREARM)):
             raise RuntimeError(f"{XML_PATH} link lengths {links} differ from UPPER_ARM/FOREARM")
-        self._goal_cache: tuple[tuple[float, float], Frame] | None = None
-
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.model.nu,), dtype=np.float32)
-        # Damping caps joint speed at gear/damping = 4 rad/s under full torque; the bound leaves
-        # margin for coupling transients, and observations are clipped to it so they always lie in it.
-        high = np.array([1, 1, 1, 1, MAX_JOINT_SPEED, MAX_JOINT_SPEED], dtype=np.float32)
-        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
 
     @property
     def target(self) -> Array:
         """Current target (block centre) position (x, y) in metres."""
         return self.data.mocap_pos[0, :2].astype(np.float32)
-
-    def state(self) -> Array:
-        """Full physical state: (qpos, qvel), float32 [4]."""
-        return np.concatenate([self.data.qpos, self.data.qvel]).astype(np.float32)
 
     def fingertip(self) -> Array:
         """Fingertip centre position (x, y) in metres."""
@@ -146,10 +135,7 @@ class ReacherEnv(MujocoEnv):
         self.data.qvel[:] = qvel
         mujoco.mj_forward(self.model, self.data)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Array, dict[str, Any]]:
-        self._reset_rng(seed, options)
+    def _start_episode(self) -> None:
         if self.task is None:
             low, high = RANDOM_TARGET_RADII
             radius = np.sqrt(self.np_random.uniform(low**2, high**2))  # uniform over the annulus' area
@@ -160,28 +146,14 @@ class ReacherEnv(MujocoEnv):
         self.data.mocap_pos[0, :2] = target
         self.data.qpos[:] = self.np_random.uniform(-np.pi, np.pi, size=self.model.nq)
         mujoco.mj_forward(self.model, self.data)
-        return self._obs(), self._info()
 
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
-        self.data.ctrl[:] = np.clip(action, -1.0, 1.0)
-        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
-        # mj_step leaves positions-derived quantities one substep stale; refresh them so that
-        # fingertip(), info and the rendered frame all describe the state in the observation.
-        mujoco.mj_forward(self.model, self.data)
-        info = self._info()
-        return self._obs(), -info["goal_distance"], False, False, info
+    def _goal_key(self) -> tuple[float, float]:
+        return (float(self.data.mocap_pos[0, 0]), float(self.data.mocap_pos[0, 1]))
 
-    def goal_image(self) -> Frame:
-        """Frame of the current target with the fingertip on it and the arm at rest."""
-        key = (float(self.data.mocap_pos[0, 0]), float(self.data.mocap_pos[0, 1]))
-        if self._goal_cache is None or self._goal_cache[0] != key:
-            goal = self.goal_data
-            mujoco.mj_resetData(self.model, goal)
-            goal.mocap_pos[:] = self.data.mocap_pos
-            goal.qpos[:] = self.goal_qpos()
-            mujoco.mj_forward(self.model, goal)
-            self._goal_cache = (key, self.render_data(goal))
-        return self._goal_cache[1].copy()
+    def _pose_goal(self, goal: mujoco.MjData) -> None:
+        """The goal image: the current target with the fingertip on it and the arm at rest."""
+        goal.mocap_pos[:] = self.data.mocap_pos
+        goal.qpos[:] = self.goal_qpos()
 
     def _obs(self) -> Array:
         q, qd = self.data.qpos, self.data.qvel

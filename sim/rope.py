@@ -11,18 +11,13 @@ See docs/envs.md.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
-
 from typing import Any, ClassVar, NamedTuple
 
 import mujoco
 import numpy as np
 import numpy.typing as npt
-from gymnasium import spaces
 
-from sim.mujoco_env import Array, Frame, MujocoEnv, check_task
+from sim.mujoco_env import Array, MujocoEnv
 
 NUM_PEARLS = 7
 PEARL_RADIUS = 0.014
@@ -174,7 +169,8 @@ def rope_xml() -> str:
 
 class RopeEnv(MujocoEnv):
     """Top-down rope pushing. Observation: the gripper's `[x, y, vx, vy]`, then the 7 pearls' `(x, y)`;
-    action: where the gripper goes, in [-1, 1]².
+    action: where the gripper goes, in [-1, 1]²; `state()`: float32 [30], the gripper's x, y, then the
+    pearls' (x, y) positions and (vx, vy) velocities.
 
     Args:
         task: index into `TASKS`, or None for a random start shape, goal shape and gripper start.
@@ -184,6 +180,11 @@ class RopeEnv(MujocoEnv):
     """
 
     TRUE_POS_NAMES: ClassVar[tuple[str, ...]] = tuple(f"pearl{i}" for i in range(NUM_PEARLS))
+    NUM_TASKS: ClassVar[int] = len(TASKS)
+    OBS_HIGH: ClassVar[Array] = np.array(
+        [GRIPPER_RANGE, GRIPPER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED, *[PEARL_RANGE] * (2 * NUM_PEARLS)],
+        dtype=np.float32,
+    )
 
     def __init__(
         self,
@@ -192,22 +193,14 @@ class RopeEnv(MujocoEnv):
         render_mode: str | None = "rgb_array",
         frame_skip: int = 100,
     ) -> None:
-        self.task = check_task(task, NUM_TASKS)
-        super().__init__(mujoco.MjModel.from_xml_string(rope_xml()), image_size, render_mode, frame_skip)
+        model = mujoco.MjModel.from_xml_string(rope_xml())
+        super().__init__(model, task, image_size, render_mode, frame_skip)
         self._xy = np.array(
             [[self.model.joint(f"pearl{i}_{a}").qposadr[0] for a in "xy"] for i in range(NUM_PEARLS)]
         )
         self._goal = np.zeros((NUM_PEARLS, 2))
         self._gripper_velocity = np.zeros(2)
         self._demo_gripper = np.zeros(2)
-        self._goal_cache: tuple[bytes, Frame] | None = None
-
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        high = np.array(
-            [GRIPPER_RANGE, GRIPPER_RANGE, MAX_OBS_SPEED, MAX_OBS_SPEED, *[PEARL_RANGE] * (2 * NUM_PEARLS)],
-            dtype=np.float32,
-        )
-        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
 
     @property
     def goal(self) -> Array:
@@ -223,7 +216,7 @@ class RopeEnv(MujocoEnv):
         return self.data.mocap_pos[0, :2].astype(np.float32)
 
     def state(self) -> Array:
-        """float32 [30]: gripper x, y, then the pearls' (x, y) positions and (vx, vy) velocities."""
+        """float32 [30]: the gripper's x, y, then the pearls' (x, y) positions and (vx, vy) velocities."""
         return np.concatenate([self.data.mocap_pos[0, :2], self.data.qpos, self.data.qvel]).astype(np.float32)
 
     def true_positions(self) -> Array:
@@ -246,10 +239,7 @@ class RopeEnv(MujocoEnv):
         self._gripper_velocity[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Array, dict[str, Any]]:
-        self._reset_rng(seed, options)
+    def _start_episode(self) -> None:
         if self.task is None:
             start, goal = self._random_shape(), self._random_shape()
             gripper = self._random_gripper(start)
@@ -259,7 +249,6 @@ class RopeEnv(MujocoEnv):
             goal = task.goal if task.goal is not None else self._demo_goal(task)
         self._goal = goal.copy()
         self.set_positions(start, gripper)
-        return self._obs(), self._info()
 
     def _demo_goal(self, task: RopeTask) -> npt.NDArray[np.float64]:
         """Play the task's demonstration in `goal_data`; its last state is the goal and its last frame
@@ -275,11 +264,9 @@ class RopeEnv(MujocoEnv):
         self._goal_cache = None
         return goal.qpos[self._xy].copy()
 
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
-        start = self._move(self.data, np.clip(action, -1.0, 1.0).astype(np.float64) * GRIPPER_RANGE)
+    def _act(self, action: npt.NDArray[Any]) -> None:
+        start = self._move(self.data, action.astype(np.float64) * GRIPPER_RANGE)
         self._gripper_velocity = (self.data.mocap_pos[0, :2] - start) / self.dt
-        info = self._info()
-        return self._obs(), -info["goal_distance"], False, False, info
 
     def _move(self, data: mujoco.MjData, end: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """One step of `data`: the gripper goes to `end`; returns where it started."""
@@ -296,18 +283,14 @@ class RopeEnv(MujocoEnv):
         mujoco.mj_forward(self.model, data)  # positions-derived quantities describe this state
         return start
 
-    def goal_image(self) -> Frame:
-        """The rope in the goal shape, at rest, with the gripper at `goal_gripper()`: where the task's
-        demonstration left it (the demonstration's last frame), else waiting in a corner."""
-        key = self._goal.tobytes()
-        if self._goal_cache is None or self._goal_cache[0] != key:
-            goal = self.goal_data
-            mujoco.mj_resetData(self.model, goal)
-            goal.qpos[self._xy] = self._goal
-            goal.mocap_pos[0, :2] = self.goal_gripper()
-            mujoco.mj_forward(self.model, goal)
-            self._goal_cache = (key, self.render_data(goal))
-        return self._goal_cache[1].copy()
+    def _goal_key(self) -> bytes:
+        return self._goal.tobytes()
+
+    def _pose_goal(self, goal: mujoco.MjData) -> None:
+        """The goal image: the rope in the goal shape, at rest, with the gripper at `goal_gripper()`: where
+        the task's demonstration left it (the demonstration's last frame), else waiting in a corner."""
+        goal.qpos[self._xy] = self._goal
+        goal.mocap_pos[0, :2] = self.goal_gripper()
 
     def goal_gripper(self) -> Array:
         """Where the goal image shows the gripper: where the demonstration ended, or `park_position()`."""

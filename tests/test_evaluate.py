@@ -17,7 +17,7 @@ from sim import collect
 from sim.dataset import Dataset
 from trainer import eval_plots
 from trainer.evaluate import arm_pose_truth, main, select_true_pos
-from trainer.metric_scores import (
+from trainer.rank_scores import (
     EvalError,
     EvalFrames,
     MetricModel,
@@ -290,7 +290,7 @@ def _ceiling_script() -> types.ModuleType:
 
 
 def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> None:
-    """docs/reacher_metric_ceiling.py --point-norms (docs/method.md, finding 15): latents are
+    """docs/reacher_metric_ceiling.py --point-norms (docs/ablations/point_norms.md): latents are
     (x0, y0, x1, y1, ...) feature points, and each reduction works on each point's displacement."""
     script = _ceiling_script()
     # Point 0 moves by (3, 4) -> 5, point 1 by (0, 1) -> 1; interleaved x, y as the soft-argmax emits.
@@ -303,8 +303,9 @@ def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> N
 
 
 def test_principal_axes_of_the_ceiling_script_find_the_latent_plane() -> None:
-    """docs/reacher_metric_ceiling.py --pca (finding 25): a latent that varies in one plane of 4 dims has
-    two principal axes spanning it, largest first, and distance in them ignores the other dims."""
+    """docs/reacher_metric_ceiling.py --pca (docs/ablations/latent_shape.md): a latent that varies in
+    one plane of 4 dims has two principal axes spanning it, largest first, and distance in them ignores
+    the other dims."""
     script = _ceiling_script()
     g = torch.Generator().manual_seed(0)
     plane = torch.randn(500, 2, generator=g, dtype=torch.float64) * torch.tensor(
@@ -320,8 +321,9 @@ def test_principal_axes_of_the_ceiling_script_find_the_latent_plane() -> None:
 
 
 def test_linear_fit_census_tells_arm_points_from_others() -> None:
-    """docs/reacher_metric_ceiling.py --pca (finding 25): a point on the forearm fits the elbow and
-    fingertip positions linearly (R² ~1); a point that follows a joint angle does not; still points are left out."""
+    """docs/reacher_metric_ceiling.py --pca (docs/ablations/latent_shape.md): a point on the forearm fits
+    the elbow and fingertip positions linearly (R² ~1); a point that follows a joint angle does not;
+    still points are left out."""
     script = _ceiling_script()
     q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(400, 2))
     elbow = np.stack([np.cos(q[:, 0]), np.sin(q[:, 0])], axis=1)

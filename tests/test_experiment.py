@@ -170,13 +170,11 @@ def test_bad_input_names_the_option(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def test_demo_is_a_small_cpu_experiment_of_dpn_against_pixel() -> None:
-    import tyro
-
-    from dpn.demo import DemoConfig, experiment_args
+    from dpn.demo import DemoConfig, demo_experiment
     from dpn.experiment_plan import ExperimentConfig, make_plan
 
     assert ExperimentConfig().reward_transform is None  # `dpn experiment`: each model's served reward
-    cfg = tyro.cli(ExperimentConfig, args=experiment_args(DemoConfig()))
+    cfg = demo_experiment(DemoConfig())
     plan = make_plan(cfg)
     assert cfg.preset == "cpu" and cfg.env == "reacher" and cfg.oracle
     assert cfg.reward_transform is None  # the demo too: -distance, as its models serve it
@@ -256,9 +254,8 @@ def test_sigterm_stops_the_runs_and_the_service_and_leaves_no_orphans(tmp_path: 
 
 
 def test_a_model_trained_before_a_config_field_existed_is_reused() -> None:
-    from dpn.experiment import LOCATION_FIELDS, same_training
-    from trainer.config import TrainConfig, preset_config
-    from trainer.run_state import config_dict
+    from dpn.experiment_train import LOCATION_FIELDS, same_training
+    from trainer.config import TrainConfig, config_dict, preset_config
 
     absent = config_dict(TrainConfig())
     expected = config_dict(preset_config("cpu"))

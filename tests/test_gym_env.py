@@ -134,7 +134,8 @@ def test_any_gym_env_registered_by_an_imported_module(tmp_path: Path) -> None:
     from sim.collect import episode_rngs
 
     out = tmp_path / "dots"
-    args = ["--env", "gym:test/Dots-v0", "--import", "test_gym_env", "--episodes", "6", "--length", "3"]
+    # This module registers the env; its name is what pytest imported it as (tests.test_gym_env).
+    args = ["--env", "gym:test/Dots-v0", "--import", __name__, "--episodes", "6", "--length", "3"]
     assert main([*args, "--size", "16", "--out", str(out)]) == 0
     meta = Dataset.open(out).manifest
     assert (meta["env_kwargs"], meta["rendered_size"], meta["resize"] is not None) == ({}, [30, 40], True)
@@ -142,7 +143,7 @@ def test_any_gym_env_registered_by_an_imported_module(tmp_path: Path) -> None:
         2,
         2,
         None,
-        ["test_gym_env"],
+        [__name__],
     )
     assert meta["action_scale"]["low"] == [-3.0, -3.0] and "true_pos" not in meta["arrays"]
     eps = Dataset.open(out).load()
@@ -204,8 +205,8 @@ def raising_points(env: object) -> dict[str, list[float]]:
         (["--import", "no_such_module_xyz"], "--import no_such_module_xyz: cannot be imported"),
         (["--true-pos", "sim.gym_points"], "--true-pos: must be module:function"),
         (["--true-pos", "sim.gym_points:nothing"], "has no function 'nothing'"),
-        (["--true-pos", "test_gym_env:bad_points"], "2 or 3 coordinates"),
-        (["--true-pos", "test_gym_env:raising_points"], "raised RuntimeError: no points here"),
+        (["--true-pos", f"{__name__}:bad_points"], "2 or 3 coordinates"),
+        (["--true-pos", f"{__name__}:raising_points"], "raised RuntimeError: no points here"),
         (["--env-kwargs", '{"max_episode_steps": 2}'], "the env ended 20 random episodes"),
         (["--env", "reacher", "--true-pos", POINTS], "--true-pos: only for --env gym:<id>"),
         (["--camera", "overhead"], "--camera overhead: gym:Pusher-v5 has no cameras of its own"),

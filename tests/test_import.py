@@ -208,7 +208,14 @@ def test_an_existing_dataset_survives_a_bad_import(
     assert "no such folder" in capsys.readouterr().err
     for flags, message in (
         (["--length", "0"], "--length must be >= 1, got 0"),
-        (["--size", "8"], "--size must be"),
+        (["--size", "8"], "--size must be in [16, 128], got 8"),
     ):
         assert main([str(src), "--out", str(tmp_path / "y"), *flags]) == 2
         assert message in capsys.readouterr().err
+    # --overwrite replaces a dataset, never another folder (checked before any episode is read).
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "keep.txt").write_text("precious")
+    assert main([str(src), "--out", str(notes), "--size", "24", "--overwrite"]) == 2
+    assert "not a dataset folder" in capsys.readouterr().err
+    assert [p.name for p in notes.iterdir()] == ["keep.txt"]

@@ -1,17 +1,14 @@
-"""dpn/Pusher-v0: API conformance, determinism, visibility, pushing physics and the collect round trip."""
+"""dpn/Pusher-v0: observation and oracle reward, random layouts, visibility, pushing physics, tasks and demos.
+
+What every env shares (registration, env checkers, seeding, goal images, argument checks, the collect
+round trip) is in tests/sim/test_envs.py."""
 
 from __future__ import annotations
 
-import warnings
-from pathlib import Path
-
-import gymnasium
 import numpy as np
 import pytest
 
-import sim
-from sim.collect import collect_episode, main
-from sim.dataset import Dataset
+from sim.collect import collect_episode
 from sim.pusher import (
     EFFECTOR_WEIGHT,
     MAX_SPEED,
@@ -50,34 +47,6 @@ def _patch(frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return frame[r - 1 : r + 2, c - 1 : c + 2].reshape(-1, 3).astype(float).mean(axis=0)
 
 
-def test_registered_and_made():
-    env = gymnasium.make(sim.PUSHER_ID, image_size=32)
-    assert env.spec is not None and env.spec.max_episode_steps == 100
-    obs, info = env.reset(seed=0)
-    assert obs.shape == (8,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
-    assert {
-        "goal_distance",
-        "distractor_displacement",
-        "pusher",
-        "target_object",
-        "pusher_goal_distance",
-    } <= set(info)
-    assert env.render().shape == (32, 32, 3)
-    env.close()
-
-
-def test_env_checkers_pass_without_warnings():
-    from gymnasium.utils.env_checker import check_env as gym_check_env
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    env = gymnasium.make(sim.PUSHER_ID)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        gym_check_env(env.unwrapped)
-        sb3_check_env(env)
-    env.close()
-
-
 def test_observation_reward_and_info(env):
     env.reset(seed=3)
     obs, reward, terminated, truncated, info = env.step(np.array([0.5, -1.0], dtype=np.float32))
@@ -94,27 +63,6 @@ def test_observation_reward_and_info(env):
     assert reward == pytest.approx(-(info["goal_distance"] + EFFECTOR_WEIGHT * pusher_gap), abs=1e-6)
     assert not terminated and not truncated
     np.testing.assert_array_equal(env.true_positions(), np.stack([env.target_object(), env.distractor()]))
-
-
-def test_deterministic_under_seed():
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(10, 2)).astype(np.float32)
-    runs = []
-    for _ in range(2):
-        e = PusherEnv(image_size=32)
-        obs, _ = e.reset(seed=11)
-        observations, frames, points = [obs], [e.render()], [e.true_positions()]
-        for a in actions:
-            observations.append(e.step(a)[0])
-            frames.append(e.render())
-            points.append(e.true_positions())
-        runs.append((np.stack(observations), np.stack(frames), np.stack(points), e.goal))
-        e.close()
-    for a, b in zip(*runs, strict=True):
-        np.testing.assert_array_equal(a, b)
-    other = PusherEnv(image_size=32)
-    other.reset(seed=12)
-    assert not np.array_equal(other.true_positions(), runs[0][2][0])
-    other.close()
 
 
 def test_random_layouts_put_objects_near_the_pusher(env):
@@ -227,70 +175,12 @@ def test_corner_goal_pose_is_an_option():
     env.close()
 
 
-def test_goal_image_matches_goal_layout_and_leaves_episode_alone():
-    env, twin = PusherEnv(task=2, image_size=48), PusherEnv(task=2, image_size=48)
-    for e in (env, twin):
-        e.reset(seed=7)
-        e.step(np.array([0.3, -0.8], dtype=np.float32))
-    state, frame = env.state(), env.render()
-    goal = env.goal_image()
-    np.testing.assert_array_equal(env.state(), state)
-    np.testing.assert_array_equal(env.render(), frame)
-    action = np.array([-0.5, 0.5], dtype=np.float32)
-    np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
-    env.reset(seed=7)
-    env.set_positions(pusher=env.goal_pusher(), target=env.goal)
-    np.testing.assert_array_equal(env.render(), goal)
-    _, reward, *_, info = env.step(np.zeros(2, dtype=np.float32))
-    assert info["goal_distance"] < 1e-6 and reward > -1e-3  # the goal state is the oracle's optimum
-    env.close()
-    twin.close()
-
-
 def test_pusher_stays_in_its_range(env):
     env.reset(seed=0)
     for _ in range(20):
         obs = env.step(np.array([1.0, -1.0], dtype=np.float32))[0]
     assert env.observation_space.contains(obs)
     np.testing.assert_allclose(env.pusher(), [PUSHER_RANGE, -PUSHER_RANGE], atol=0.005)
-
-
-def test_collect_round_trip(tmp_path: Path):
-    out = tmp_path / "pusher"
-    assert main(["--env", "pusher", "--episodes", "3", "--size", "32", "--seed", "2", "--out", str(out)]) == 0
-    ds = Dataset.open(out)
-    meta = ds.manifest
-    assert (meta["env_id"], meta["length"], meta["true_pos_names"]) == (
-        sim.PUSHER_ID,
-        15,
-        ["target", "distractor"],
-    )
-    assert (meta["action_dim"], meta["state_dim"]) == (2, 16) and "velocities" in meta["policy"]
-    eps = ds.load()
-    assert eps["images"].shape == (3, 16, 32, 32, 3) and eps["true_pos"].shape == (3, 16, 2, 2)
-    assert eps["actions"].shape == (3, 15, 2) and eps["goal_pos"].shape == (3, 2)
-    env = PusherEnv(image_size=32)
-    again = collect_episode(env, seed=2, index=1, length=15)
-    env.close()
-    assert set(again) == set(eps)
-    for name, array in again.items():
-        np.testing.assert_array_equal(eps[name][1], array)
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "name"),
-    [
-        ({"task": -1}, "task"),
-        ({"task": NUM_TASKS}, "task"),
-        ({"task": 0.5}, "task"),
-        ({"image_size": 8}, "image_size"),
-        ({"render_mode": "human"}, "render_mode"),
-        ({"frame_skip": 0}, "frame_skip"),
-    ],
-)
-def test_bad_constructor_args(kwargs, name):
-    with pytest.raises(ValueError, match=name):
-        PusherEnv(**kwargs)
 
 
 def test_dpn_experiment_runs_the_oracle_tuned_setup_per_env():

@@ -1,14 +1,13 @@
-"""dpn/Reacher-v0: API conformance, determinism, visibility and action recoverability."""
+"""dpn/Reacher-v0: the arm's kinematics, observation and reward, visibility, tasks and action recoverability.
+
+What every env shares (registration, env checkers, seeding, goal images, argument checks) is in
+tests/sim/test_envs.py."""
 
 from __future__ import annotations
 
-import warnings
-
-import gymnasium
 import numpy as np
 import pytest
 
-import sim
 from sim.reacher import (
     FOREARM,
     NUM_TASKS,
@@ -68,30 +67,6 @@ def test_the_arm_moves_most_at_the_elbow_or_the_fingertip():
     assert (moved[:, 63] < moved[:, 31]).any()  # the elbow is sometimes the farthest: not the tip alone
 
 
-def test_registered_and_made():
-    env = gymnasium.make(sim.REACHER_ID, image_size=32)
-    assert env.spec is not None and env.spec.max_episode_steps == 50
-    obs, info = env.reset(seed=0)
-    assert obs.shape == (6,) and obs.dtype == np.float32
-    assert env.action_space.shape == (2,)
-    assert {"goal_distance", "fingertip"} <= set(info)
-    frame = env.render()
-    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8
-    env.close()
-
-
-def test_env_checkers_pass_without_warnings():
-    from gymnasium.utils.env_checker import check_env as gym_check_env
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    env = gymnasium.make(sim.REACHER_ID)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        gym_check_env(env.unwrapped)
-        sb3_check_env(env)
-    env.close()
-
-
 def test_observation_layout_reward_and_info(env):
     env.reset(seed=3)
     obs, reward, terminated, truncated, info = env.step(np.array([0.5, -0.5], dtype=np.float32))
@@ -103,27 +78,6 @@ def test_observation_layout_reward_and_info(env):
     )
     assert reward == -info["goal_distance"]
     assert not terminated and not truncated
-
-
-def test_deterministic_under_seed():
-    envs = [ReacherEnv(image_size=32), ReacherEnv(image_size=32)]
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(8, 2)).astype(np.float32)
-    runs = []
-    for e in envs:
-        obs, _ = e.reset(seed=123)
-        frames, observations = [e.render()], [obs]
-        for a in actions:
-            observations.append(e.step(a)[0])
-            frames.append(e.render())
-        runs.append((np.stack(observations), np.stack(frames), e.target))
-        e.close()
-    np.testing.assert_array_equal(runs[0][0], runs[1][0])
-    np.testing.assert_array_equal(runs[0][1], runs[1][1])
-    np.testing.assert_array_equal(runs[0][2], runs[1][2])
-    other = ReacherEnv(image_size=32)
-    obs, _ = other.reset(seed=124)
-    assert not np.array_equal(obs, runs[0][0][0])
-    other.close()
 
 
 def test_reset_distribution(env):
@@ -182,29 +136,6 @@ def test_tasks_are_fixed_and_reachable():
     env.close()
 
 
-def test_goal_image_matches_goal_pose_and_leaves_episode_alone():
-    env, twin = ReacherEnv(task=4, image_size=48), ReacherEnv(task=4, image_size=48)
-    for e in (env, twin):
-        e.reset(seed=7)
-        e.step(np.array([0.3, -0.8], dtype=np.float32))
-    state, frame = env.state(), env.render()
-    goal = env.goal_image()
-    assert goal.shape == (48, 48, 3) and goal.dtype == np.uint8
-    # The episode is untouched: same state, same frame, and the next step matches a twin's.
-    np.testing.assert_array_equal(env.state(), state)
-    np.testing.assert_array_equal(env.render(), frame)
-    action = np.array([-0.5, 0.5], dtype=np.float32)
-    np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
-    # At the goal pose with zero velocity, the frame is the goal image and the distance is ~0.
-    env.set_state(env.goal_qpos(), [0.0, 0.0])
-    np.testing.assert_array_equal(env.render(), goal)
-    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
-    assert info["goal_distance"] < 1e-4
-    assert not np.array_equal(goal, frame)
-    env.close()
-    twin.close()
-
-
 def test_action_recoverable_from_two_frames(env):
     """Overdamped joints: the displacement in one step follows that step's torque almost exactly."""
     rng = np.random.default_rng(0)
@@ -222,27 +153,3 @@ def test_action_recoverable_from_two_frames(env):
         corr = np.corrcoef(a[:, joint], d[:, joint])[0, 1]
         assert corr >= 0.9, f"joint {joint}: corr(action, displacement) = {corr:.3f}"
     assert 0.2 < np.abs(d).max() < 0.6  # visible (about 0.4 rad at full torque), not wild
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "name"),
-    [
-        ({"task": -1}, "task"),
-        ({"task": NUM_TASKS}, "task"),
-        ({"task": 1.5}, "task"),
-        ({"task": True}, "task"),
-        ({"image_size": 15}, "image_size"),
-        ({"image_size": 129}, "image_size"),
-        ({"image_size": "64"}, "image_size"),
-        ({"render_mode": "human"}, "render_mode"),
-        ({"frame_skip": 0}, "frame_skip"),
-    ],
-)
-def test_bad_constructor_args(kwargs, name):
-    with pytest.raises(ValueError, match=name):
-        ReacherEnv(**kwargs)
-
-
-def test_bad_task_message_names_the_range():
-    with pytest.raises(ValueError, match=rf"\[0, {NUM_TASKS - 1}\]"):
-        gymnasium.make(sim.REACHER_ID, task=NUM_TASKS)

@@ -6,15 +6,12 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).parent / "service"))
-
-from service_helpers import TOKEN, images, make_repo, running, settings_for
+from tests.utils.service import TOKEN, images, make_repo, running, settings_for
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 MARKER = "<!-- curl examples: run verbatim by tests/test_readme_examples.py -->"

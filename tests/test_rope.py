@@ -1,17 +1,14 @@
-"""dpn/Rope-v0: API conformance, determinism, visibility, rope physics and the collect round trip."""
+"""dpn/Rope-v0: the gripper action and pearl reward, rope physics, visibility, tasks and demonstrations.
+
+What every env shares (registration, env checkers, seeding, goal images, argument checks, the collect
+round trip) is in tests/sim/test_envs.py."""
 
 from __future__ import annotations
 
-import warnings
-from pathlib import Path
-
-import gymnasium
 import numpy as np
 import pytest
 
-import sim
-from sim.collect import collect_episode, main
-from sim.dataset import Dataset
+from sim.collect import collect_episode
 from sim.rope import (
     GRIPPER_RANGE,
     MIN_TASK_DISTANCE,
@@ -46,32 +43,10 @@ def _to_action(xy) -> np.ndarray:
     return (np.asarray(xy, dtype=np.float32) / GRIPPER_RANGE).astype(np.float32)
 
 
-def test_registered_and_made():
-    env = gymnasium.make(sim.ROPE_ID, image_size=32)
-    assert env.spec is not None and env.spec.max_episode_steps == 10
-    obs, info = env.reset(seed=0)
-    assert obs.shape == (4 + 2 * NUM_PEARLS,) and obs.dtype == np.float32 and env.action_space.shape == (2,)
-    # The policy sees the gripper and every pearl: the same state whichever reward it learns from.
-    np.testing.assert_allclose(obs[4:], env.unwrapped.pearls().ravel(), atol=1e-6)
-    assert {"goal_distance", "gripper", "pearls"} <= set(info)
-    assert env.render().shape == (32, 32, 3)
-    env.close()
-
-
-def test_env_checkers_pass_without_warnings():
-    from gymnasium.utils.env_checker import check_env as gym_check_env
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    env = gymnasium.make(sim.ROPE_ID)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        gym_check_env(env.unwrapped)
-        sb3_check_env(env)
-    env.close()
-
-
 def test_action_is_where_the_gripper_goes_and_reward_is_the_pearl_distance(env):
-    env.reset(seed=3)
+    obs, _ = env.reset(seed=3)
+    # The policy sees the gripper and every pearl: the same state whichever reward it learns from.
+    np.testing.assert_allclose(obs[4:], env.pearls().ravel(), atol=1e-6)
     start = env.gripper()
     obs, reward, terminated, truncated, info = env.step(np.array([0.5, -1.0], dtype=np.float32))
     np.testing.assert_allclose(env.gripper(), [0.5 * GRIPPER_RANGE, -GRIPPER_RANGE], atol=1e-6)
@@ -81,27 +56,6 @@ def test_action_is_where_the_gripper_goes_and_reward_is_the_pearl_distance(env):
     assert info["goal_distance"] == pytest.approx(float(expected), abs=1e-6)
     assert reward == -info["goal_distance"] and not terminated and not truncated
     np.testing.assert_array_equal(env.true_positions(), env.pearls())
-
-
-def test_deterministic_under_seed():
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(6, 2)).astype(np.float32)
-    runs = []
-    for _ in range(2):
-        e = RopeEnv(image_size=32)
-        obs, _ = e.reset(seed=21)
-        observations, frames, points = [obs], [e.render()], [e.pearls()]
-        for a in actions:
-            observations.append(e.step(a)[0])
-            frames.append(e.render())
-            points.append(e.pearls())
-        runs.append((np.stack(observations), np.stack(frames), np.stack(points), e.goal))
-        e.close()
-    for a, b in zip(*runs, strict=True):
-        np.testing.assert_array_equal(a, b)
-    other = RopeEnv(image_size=32)
-    other.reset(seed=22)
-    assert not np.array_equal(other.pearls(), runs[0][2][0])
-    other.close()
 
 
 def test_random_data_stable_rope_moving_and_gripper_displacement_recoverable(env):
@@ -204,62 +158,7 @@ def test_demonstration_tasks_goal_is_the_demonstrations_last_frame(task):
     env.close()
 
 
-def test_goal_image_matches_goal_shape_and_leaves_episode_alone():
-    env, twin = RopeEnv(task=2, image_size=48), RopeEnv(task=2, image_size=48)
-    for e in (env, twin):
-        e.reset(seed=7)
-        e.step(np.array([0.3, -0.8], dtype=np.float32))
-    state, frame = env.state(), env.render()
-    goal = env.goal_image()
-    np.testing.assert_array_equal(env.state(), state)
-    np.testing.assert_array_equal(env.render(), frame)
-    action = np.array([-0.5, 0.5], dtype=np.float32)
-    np.testing.assert_array_equal(env.step(action)[0], twin.step(action)[0])
-    env.set_positions(pearls=env.goal, gripper=env.park_position())
-    np.testing.assert_array_equal(env.render(), goal)
-    assert (
-        env.step(_to_action(env.park_position().clip(-GRIPPER_RANGE, GRIPPER_RANGE)))[4]["goal_distance"]
-        < 1e-4
-    )
-    env.close()
-    twin.close()
-
-
 def test_rope_shape_checks_its_input():
     np.testing.assert_allclose(rope_shape(np.zeros(5)).mean(axis=0), 0.0, atol=1e-12)
     with pytest.raises(ValueError, match="turns"):
         rope_shape(np.zeros(6))
-
-
-def test_collect_round_trip(tmp_path: Path):
-    out = tmp_path / "rope"
-    assert main(["--env", "rope", "--episodes", "2", "--size", "32", "--seed", "4", "--out", str(out)]) == 0
-    ds = Dataset.open(out)
-    meta = ds.manifest
-    assert (meta["env_id"], meta["length"], meta["state_dim"]) == (sim.ROPE_ID, 10, 30)
-    assert meta["true_pos_names"] == [f"pearl{i}" for i in range(NUM_PEARLS)] and "position" in meta["policy"]
-    eps = ds.load()
-    assert eps["images"].shape == (2, 11, 32, 32, 3) and eps["true_pos"].shape == (2, 11, NUM_PEARLS, 2)
-    assert eps["actions"].shape == (2, 10, 2) and eps["goal_pearls"].shape == (2, NUM_PEARLS, 2)
-    env = RopeEnv(image_size=32)
-    again = collect_episode(env, seed=4, index=1, length=10)
-    env.close()
-    assert set(again) == set(eps)
-    for name, array in again.items():
-        np.testing.assert_array_equal(eps[name][1], array)
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "name"),
-    [
-        ({"task": -1}, "task"),
-        ({"task": NUM_TASKS}, "task"),
-        ({"task": "S"}, "task"),
-        ({"image_size": 200}, "image_size"),
-        ({"render_mode": "human"}, "render_mode"),
-        ({"frame_skip": 0}, "frame_skip"),
-    ],
-)
-def test_bad_constructor_args(kwargs, name):
-    with pytest.raises(ValueError, match=name):
-        RopeEnv(**kwargs)

@@ -9,9 +9,7 @@ spaced unevenly, so a metric of the dot's position ranks step counts imperfectly
 from __future__ import annotations
 
 import dataclasses
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,14 +22,12 @@ from metric.checkpoint import load_version, read_manifest, version_path
 from metric.reward import distance
 from metric.wire import encode_png
 from sim.dataset import Dataset, DatasetWriter, write_shard
+from tests.utils.service import running, settings_for
 from trainer.config import PRESETS
 from trainer.methods import MethodUnavailable, to_batch
 from trainer.run_state import STATE_TENSORS
 from trainer.temporal import GoalSampler, TemporalDistance
 from trainer.train import main, parse_config
-
-sys.path.insert(0, str(Path(__file__).parent / "service"))
-from service_helpers import running, settings_for
 
 SIZE, CELLS, LENGTH = 16, 12, 5
 # Cell k sits at 0.3 u + 0.7 u^2 (u = k / (CELLS - 1)): steps widen along the line.
@@ -192,5 +188,6 @@ def test_tiny_and_cpu_presets_build_it() -> None:
         assert not any(p.requires_grad for p in method.target.parameters())
     assert PRESETS["tiny"].horizon == 1
     for bad in (["--temporal-expectile", "1.0"], ["--temporal-future-goals", "1.5"], ["--horizon", "2"]):
+        config = parse_config(["--method", "temporal", *bad])
         with pytest.raises(MethodUnavailable):
-            TemporalDistance(parse_config(["--method", "temporal", *bad]), 2, parse_config(bad).horizon)
+            TemporalDistance(config, 2, config.horizon)

@@ -333,7 +333,7 @@ def test_tiny_preset_learns_past_the_mean_action_floor(tmp_path_factory: pytest.
 @pytest.mark.parametrize(
     ("argv", "steps", "grad_clip"),
     [
-        (["--preset", "cpu"], 10000, 1.0),  # DPN's outer clip (docs/method.md, finding 24)
+        (["--preset", "cpu"], 10000, 1.0),  # DPN's outer clip (docs/ablations/grad_clip.md)
         (["--method", "inverse"], 8000, 0.0),  # the baselines keep what they were measured with
         (["--method=vae", "--preset=cpu"], 8000, 0.0),
         (["--method", "pixel", "--preset", "cpu"], 8000, 0.0),

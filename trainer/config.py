@@ -1,33 +1,56 @@
-"""`dpn train` configuration: one dataclass, three presets, every field overridable from the CLI.
+"""`dpn train` configuration: option groups, the flat `TrainConfig` they make, presets, and its JSON form.
 
-`--preset` picks the defaults (`paper`, `cpu`, `tiny`); any other flag then overrides one field of
-that preset, e.g. `dpn train --preset cpu --n-plan-steps 10 --encoder.channels 16 16 16 16`.
-`docs/method.md` says which numbers come from the paper and which from our measurements.
+The options are declared once, in groups: the job (`RunOptions`), what every method trains with
+(`TrainingOptions`), each method's own (`DPNOptions`, `InverseOptions`, `VAEOptions`,
+`TemporalOptions`) and validation, logs and checkpoints (`ValidationOptions`). `TrainConfig` is
+all of them in one flat frozen dataclass: what the methods read, and what a run records
+(`config_dict`: state.json, the manifest's training_config). trainer/cli.py turns the groups into
+`dpn train`'s flags, a method's own only under that method.
+
+A preset is a file, trainer/presets/<name>.toml: its values, and per method what differs for it.
+docs/method.md, "Presets", says which numbers come from the paper and which from our measurements.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
+import tomllib
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
+
+import tyro
 
 from metric.encoder import EncoderConfig
 from metric.reward import EXPORT_TRANSFORM, RewardTransform
 
 PlanInit = Literal["posterior", "prior", "zero"]
+MethodName = Literal["dpn", "inverse", "vae", "pixel", "temporal"]
+PresetName = Literal["paper", "cpu", "tiny"]
+# The one spelling of the method names: trainer.methods registers these, `dpn experiment` imports them.
+METHOD_NAMES: tuple[MethodName, ...] = get_args(MethodName)
+PRESET_NAMES: tuple[PresetName, ...] = get_args(PresetName)
+PRESET_DIR = Path(__file__).parent / "presets"
+
+
+class UsageError(Exception):
+    """Bad input to `dpn train`: printed as one line, exit code 2."""
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Train a goal metric on a random-interaction dataset and export its encoder to the model repository."""
+class RunOptions:
+    """The job: what to train on, where it goes, how it runs."""
 
     data: Path | None = None
     """Dataset folder written by `dpn collect` (required)."""
-    method: str = "dpn"
-    """Which metric to learn: dpn, inverse, vae, pixel or temporal."""
-    preset: str = "cpu"
-    """Defaults to start from: paper (the paper's numbers), cpu (our measured winner), tiny (tests)."""
+    method: MethodName = "dpn"
+    """Which metric to learn (its own options: `dpn train --method M --help`)."""
+    preset: PresetName = "cpu"
+    """Defaults to start from (trainer/presets/<name>.toml): paper (the paper's numbers), cpu (our measured winner), tiny (tests)."""
     steps: int = 6000
     """Total optimiser steps (with --resume: the total to reach, counting the steps already done)."""
     repo: Path = Path("models")
@@ -51,8 +74,13 @@ class TrainConfig:
     nproc: int = 1
     """Local processes to train on with DistributedDataParallel (1: no DDP; under torchrun leave it at 1)."""
 
+
+@dataclass(frozen=True)
+class TrainingOptions:
+    """What every method trains with."""
+
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    """Encoder architecture (image_size always follows the dataset)."""
+    """Encoder architecture (the image size follows the dataset; point weights are set at export)."""
     horizon: int = 1
     """Actions per training segment T (the segment is o_t, a_t..a_{t+T-1}, o_{t+T})."""
     batch_size: int = 32
@@ -61,6 +89,15 @@ class TrainConfig:
     """Adam learning rate (the paper: 5e-4)."""
     grad_clip: float = 0.0
     """Clip the global gradient norm of the outer update (0: off)."""
+    huber_delta: float = 0.85
+    """Huber delta of the served reward, DPN's planning loss and the temporal TD loss (the paper: 0.85)."""
+    reward_transform: RewardTransform = EXPORT_TRANSFORM
+    """The reward the exported version serves by default: neg-distance (-d) or paper (-exp(d)); docs/service.md."""
+
+
+@dataclass(frozen=True)
+class DPNOptions:
+    """The planner, the latent dynamics g, the inference net q and the action decoder h (--method dpn)."""
 
     hidden: int = 128
     """Hidden units of the latent dynamics g (the paper: 128)."""
@@ -94,10 +131,8 @@ class TrainConfig:
     """Planner start z'^(0): posterior (z ~ q(z|a), the paper), prior (z ~ N(0, I)) or zero."""
     join_state: bool = False
     """g also sees the joint state at the segment's start (as the authors' code joins it to the latent)."""
-    state_dim: int = 0
-    """Size of that joint state (set from the dataset when join_state is on)."""
-    huber_delta: float = 0.85
-    """Huber delta of the planning loss and of the served reward (the paper: 0.85)."""
+    state_dim: tyro.conf.Suppress[int] = 0
+    """Size of that joint state (set from the dataset when join_state is on: not a flag)."""
     plan_points: int = 0
     """Feature points of the goal the planner's loss sees per training segment, drawn at random (0: all; the paper)."""
     plan_points_from: int = 0
@@ -106,25 +141,49 @@ class TrainConfig:
     """Start `plan_points` at the first validation from `plan_points_from` on with action MSE / floor <= this in every dim (0: no gate)."""
     point_motion_power: float = 0.0
     """Export each feature point weighted by (its mean motion per step over training episodes / the largest)^this (0: unweighted; the paper)."""
-    reward_transform: RewardTransform = EXPORT_TRANSFORM
-    """The reward the exported version serves by default: neg-distance (-d) or paper (-exp(d)); docs/service.md."""
     point_noise: float = 0.0
     """Std of Gaussian noise added to every feature-point coordinate of both frames in training, not validation (0: off; the paper)."""
 
-    vae_beta: float = 1.0
-    """VAE baseline: weight of its KL term."""
+
+@dataclass(frozen=True)
+class InverseOptions:
+    """The inverse model and its forward-consistency loss (--method inverse)."""
+
+    hidden: int = 128
+    """Hidden units of the inverse and forward models."""
     inverse_forward_weight: float = 0.1
-    """Inverse-model baseline: weight of the forward-consistency loss (Pathak et al.)."""
+    """Weight of the forward-consistency loss (Pathak et al.)."""
+    point_motion_power: float = 0.0
+    """Export each feature point weighted by (its mean motion per step over training episodes / the largest)^this (0: unweighted)."""
+
+
+@dataclass(frozen=True)
+class VAEOptions:
+    """The VAE baseline (--method vae)."""
+
+    vae_beta: float = 1.0
+    """Weight of the VAE's KL term."""
+
+
+@dataclass(frozen=True)
+class TemporalOptions:
+    """The temporal distance, a goal-conditioned TD value (--method temporal; docs/temporal.md)."""
+
     temporal_expectile: float = 0.95
-    """Temporal distance: expectile tau of its TD loss (0.5: the behaviour's value; toward 1: the shortest path; HILP: 0.95)."""
+    """Expectile tau of the TD loss (0.5: the behaviour's value; toward 1: the shortest path; HILP: 0.95)."""
     temporal_discount: float = 0.99
-    """Temporal distance: discount gamma; the trained d of a goal k steps away is (1 - gamma^k) / (1 - gamma)."""
+    """Discount gamma; the trained d of a goal k steps away is (1 - gamma^k) / (1 - gamma)."""
     temporal_future_goals: float = 0.625
-    """Temporal distance: fraction of goals drawn from the same episode's later frames, the rest at random (HILP: 0.625)."""
+    """Fraction of goals drawn from the same episode's later frames, the rest at random (HILP: 0.625)."""
     temporal_target_ema: float = 0.02
-    """Temporal distance: Polyak rate of the target encoder that forms the TD targets (HILP: 0.005, too slow for our step budgets)."""
+    """Polyak rate of the target encoder that forms the TD targets (HILP: 0.005, too slow for our step budgets)."""
     temporal_head_dim: int = 32
-    """Temporal distance: linear head on the feature points, the served latent (0: the points; HILP's latent: 32)."""
+    """Linear head on the feature points, the served latent (0: the points; HILP's latent: 32)."""
+
+
+@dataclass(frozen=True)
+class ValidationOptions:
+    """Validation, logs and the training state."""
 
     val_fraction: float = 0.1
     """Fraction of episodes held out for validation."""
@@ -140,87 +199,107 @@ class TrainConfig:
     """Warn when, past this fraction of the steps, validation action MSE is above 0.9 x the mean-action floor."""
 
 
-_PAPER = TrainConfig(
-    preset="paper",
-    steps=20000,
-    encoder=EncoderConfig(
-        channels=(64, 64, 64, 64),
-        strides=(1, 1, 1, 1),
-        norm="none",
-        activation="relu",
-        sharpness=1.0,
-    ),
-    horizon=5,
-    lr=5e-4,
-    beta=0.5,
-    decoder_std=1.0,
-    n_plan_steps=20,
-    alpha_init=0.05,
-    planner_grad_clip=0.0,
-    plan_init="posterior",
-)
+# Listed last-first: a dataclass orders the fields of its bases from the last base to the first.
+@dataclass(frozen=True)
+class TrainConfig(
+    ValidationOptions, TemporalOptions, InverseOptions, VAEOptions, DPNOptions, TrainingOptions, RunOptions
+):
+    """One training job: every option of every group (the class defaults mean what a record made
+    before an option existed did)."""
 
-# plan_points 8 once both joints are learned: more points on the fingertip, at no cost to the
-# arm's pose or the action loss (docs/method.md, findings 21-23). The outer clip at the gradient
-# norm's median (~1) is what lets every seed learn both joints; it slows them, hence 10,000 steps
-# (finding 24). The exported points are weighted by their motion per step to the 4th power, which
-# makes the served distance the end effector's (finding 28: powers 4-16 rank alike on training
-# episodes; 4 keeps more points in the reward, and SAC ended closer with it than with 8).
-_CPU = TrainConfig(
-    preset="cpu",
-    steps=10000,
-    grad_clip=1.0,
-    encoder=EncoderConfig(
-        channels=(32, 32, 32, 32), strides=(2, 2, 1, 1), norm="layer", activation="silu", sharpness=10.0
-    ),
-    horizon=1,
-    batch_size=32,
-    lr=1e-3,
-    residual_dynamics=True,
-    join_state=True,
-    n_plan_steps=20,
-    alpha_init=0.25,
-    planner_grad_clip=25.0,
-    plan_init="zero",
-    plan_points=8,
-    plan_points_gate=0.05,
-    point_motion_power=4.0,
-)
 
-# 1,500 steps: at 600 the first joint was learned by 2 of 4 seeds, at 1,500 by 4 of 4 (~60 CPU s, issue 4).
-_TINY = dataclasses.replace(
-    _CPU,
-    preset="tiny",
-    steps=1500,
-    grad_clip=0.0,  # the clip slows learning, and 1,500 steps have none to spare
-    plan_points=0,  # its gate would not open in 1,500 steps: off, so tests set plan_points themselves
-    plan_points_gate=0.0,
-    point_motion_power=0.0,  # a regression test of learning: it checks the trained points themselves
-    val_every=500,
-    val_segments=128,
-    log_every=20,
-    save_every=500,
-)
-
-PRESETS: dict[str, TrainConfig] = {"paper": _PAPER, "cpu": _CPU, "tiny": _TINY}
-METHOD_NAMES = ("dpn", "inverse", "vae", "pixel", "temporal")
-
-# The presets are DPN's. The baselines keep what they were measured with (docs/results.md): the
-# `cpu` preset's steps and clip from before DPN's clip, which was tested on DPN alone, and unweighted
-# points (the motion weights lift DPN's latent, a code of the arm, not the inverse model's: finding 28).
-BASELINE_OVERRIDES: dict[str, dict[str, Any]] = {
-    "cpu": {"steps": 8000, "grad_clip": 0.0, "point_motion_power": 0.0},
+# Each method's own options; a method absent takes none. The fields of the other methods' groups
+# keep their preset values, so every run records every field.
+METHOD_OPTIONS: dict[MethodName, type] = {
+    "dpn": DPNOptions,
+    "inverse": InverseOptions,
+    "vae": VAEOptions,
+    "temporal": TemporalOptions,
 }
 
 
-# The temporal distance keeps the baselines' `cpu` settings but its steps: 4,000 is what its
-# reacher row was measured with, on a budget that shared two cores (docs/method.md, "Temporal distance").
-TEMPORAL_OVERRIDES: dict[str, dict[str, Any]] = {"cpu": {"steps": 4000}}
+def option_names(group: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(group)}
+
+
+def config_dict(config: TrainConfig) -> dict[str, Any]:
+    """The flat JSON form a run records (state.json, the manifest's training_config): one key per field."""
+    data = dataclasses.asdict(config)
+    data["encoder"] = config.encoder.to_dict()
+    return json.loads(json.dumps(data, default=str))
+
+
+def _typed(name: str, hint: Any, value: Any) -> Any:
+    """A JSON or TOML value as the field's type: paths as Path, ints as floats where floats go, Literals checked."""
+    literal = typing.get_origin(hint) is Literal
+    if value is None:
+        return None
+    if hint is Path or (not literal and Path in get_args(hint)):
+        return Path(value)
+    if literal and value not in get_args(hint):
+        raise UsageError(f"{name}: {value!r} is not one of {', '.join(map(str, get_args(hint)))}")
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def _replace(base: TrainConfig, values: Mapping[str, Any]) -> TrainConfig:
+    """`base` with `values` (config_dict's keys, the encoder's a table of its own) typed and checked."""
+    hints = typing.get_type_hints(TrainConfig)
+    unknown = sorted(set(values) - set(hints))
+    if unknown:
+        raise UsageError(f"{unknown[0]}: not a training option (unknown keys: {', '.join(unknown)})")
+    typed = {k: _typed(k, hints[k], v) for k, v in values.items() if k != "encoder"}
+    if "encoder" in values:
+        try:
+            typed["encoder"] = EncoderConfig.from_dict({**base.encoder.to_dict(), **values["encoder"]})
+        except (TypeError, ValueError) as exc:
+            raise UsageError(f"encoder: {exc}") from exc
+    return dataclasses.replace(base, **typed)
+
+
+@functools.cache
+def preset_file(preset: str) -> dict[str, Any]:
+    """trainer/presets/<preset>.toml as read: its values, and under `method` each method's overrides."""
+    if preset not in PRESET_NAMES:
+        raise UsageError(f"--preset: unknown preset {preset!r} (choose from {', '.join(PRESET_NAMES)})")
+    with open(PRESET_DIR / f"{preset}.toml", "rb") as fh:
+        return tomllib.load(fh)
 
 
 def preset_config(preset: str, method: str = "dpn") -> TrainConfig:
-    """The defaults of `dpn train --preset PRESET --method METHOD`."""
-    overrides = BASELINE_OVERRIDES.get(preset, {}) if method != "dpn" else {}
-    if method == "temporal":
-        overrides = {**overrides, **TEMPORAL_OVERRIDES.get(preset, {})}
-    return dataclasses.replace(PRESETS[preset], **overrides)
+    """The defaults of `dpn train --preset PRESET --method METHOD`: the preset file's values, then its
+    `[method.METHOD]` table's."""
+    if method not in METHOD_NAMES:
+        raise UsageError(f"--method: unknown method {method!r} (choose from {', '.join(METHOD_NAMES)})")
+    values = dict(preset_file(preset))
+    overrides = dict(values.pop("method", {}).get(method, {}))
+    if "encoder" in overrides:
+        overrides["encoder"] = {**values.get("encoder", {}), **overrides["encoder"]}
+    base = TrainConfig(preset=typing.cast(PresetName, preset), method=typing.cast(MethodName, method))
+    return _replace(base, {**values, **overrides})
+
+
+def config_from_dict(data: Mapping[str, Any]) -> TrainConfig:
+    """The inverse of `config_dict`; a key left out takes its value from the preset and method named."""
+    base = preset_config(str(data.get("preset", "cpu")), str(data.get("method", "dpn")))
+    return _replace(base, data)
+
+
+def write_config(path: Path, config: TrainConfig) -> None:
+    """A training job as the JSON file `dpn train --config FILE` runs."""
+    Path(path).write_text(json.dumps(config_dict(config), indent=1) + "\n")
+
+
+def read_config(path: Path) -> TrainConfig:
+    """The job in a `write_config` file (or one written by hand: keys left out follow its preset)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UsageError(f"--config: cannot read {path} ({exc})") from exc
+    if not isinstance(data, dict):
+        raise UsageError(f"--config: {path} holds no JSON object")
+    return config_from_dict(data)
+
+
+PRESETS: dict[str, TrainConfig] = {name: preset_config(name) for name in PRESET_NAMES}

@@ -106,6 +106,21 @@ def sampling_seed(seed: int, rank: Rank, step: int = 0) -> int:
     return int(np.random.SeedSequence((seed, rank.rank, step)).generate_state(1)[0])
 
 
+def sampling_rng(
+    seed: int, rank: Rank, step: int = 0, restored: np.random.Generator | None = None
+) -> np.random.Generator:
+    """This rank's segment-sampling RNG from `step` on; a rank but 0 also reseeds torch from it.
+
+    Called once the weights are built (from the same seed on every rank), and again after a resume
+    with the RNG `load_state` restored: only rank 0's RNGs are in the training state, so rank 0 keeps
+    them and the others start fresh streams from the step reached."""
+    if restored is not None and rank.is_main:
+        return restored
+    if not rank.is_main:
+        torch.manual_seed(sampling_seed(seed, rank, step))
+    return np.random.default_rng(sampling_seed(seed, rank, step))
+
+
 class _LossModule(nn.Module):
     """DDP only hooks `forward`; the method's training entry point is `loss`."""
 
@@ -152,6 +167,11 @@ def set_threads(threads: int, rank: Rank) -> None:
 
 def silent(*_: object) -> None:
     """The log of ranks other than 0."""
+
+
+def main_log(log: Callable[[str], None], rank: Rank) -> Callable[[str], None]:
+    """`log` on rank 0; the others print nothing (every rank fails or succeeds alike)."""
+    return log if rank.is_main else silent
 
 
 def check_ranks_agree(method: Method, rank: Rank, path: Path) -> None:

@@ -315,7 +315,7 @@ class DPN(Method):
         x_start, x_goal = self.encode_pair(batch)
         if self.config.point_noise:
             # Feature points are image positions, which the encoder cannot rescale past this noise: it
-            # rewards the points that move most per action (docs/method.md, finding 27: it lost).
+            # rewards the points that move most per action (docs/ablations/point_noise.md: it lost).
             noise = self.config.point_noise
             x_start, x_goal = (x + noise * torch.randn_like(x) for x in (x_start, x_goal))
         mean, log_std = self.posterior(batch.actions)
@@ -376,7 +376,8 @@ class DPN(Method):
 
     def after_validation(self, step: int, metrics: dict[str, float]) -> str | None:
         # From scratch, few points push every point to the upper arm before the elbow is learned
-        # (docs/method.md, finding 21): the gate waits until the planner recovers every action.
+        # (docs/ablations/plan_points.md, "Few points help once both joints are learned"): the gate
+        # waits until the planner recovers every action.
         gate = self.config.plan_points_gate
         if gate <= 0 or not self.config.plan_points or self.plan_points_start is not None:
             return None

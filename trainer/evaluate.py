@@ -12,7 +12,7 @@ distance (Euclidean between the dataset's `true_pos` points, averaged over point
 
 and plots the normalised distance to the goal along trajectories that approach it
 (see `trainer.eval_plots`). Writes metric_table.md, metrics.json and metric_along_trajectory.png.
-The scoring itself lives in `trainer.metric_scores`; this file loads models and data and reports.
+The scoring itself lives in `trainer.rank_scores`; this file loads models and data and reports.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from metric.encoder import check_images
 from sim.dataset import Dataset, DatasetError
 from sim.reacher import arm_points
 from trainer import eval_plots
-from trainer.metric_scores import (
+from trainer.rank_scores import (
     EvalError,
     MetricModel,
     control_model,

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol, cast
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from metric.encoder import EncoderConfig
+from trainer.config import METHOD_NAMES, MethodName
 
 if TYPE_CHECKING:
     from trainer.config import TrainConfig
@@ -141,7 +142,8 @@ def _temporal(config: TrainConfig, action_dim: int, horizon: int) -> Method:
     return TemporalDistance(config, action_dim, horizon)
 
 
-METHODS: dict[str, MethodFactory] = {
+# Keyed by trainer.config's MethodName, where the names are spelt: mypy refuses a key spelt otherwise.
+METHODS: dict[MethodName, MethodFactory] = {
     "dpn": _dpn,
     "inverse": _from_baselines("inverse"),
     "vae": _from_baselines("vae"),
@@ -151,6 +153,6 @@ METHODS: dict[str, MethodFactory] = {
 
 
 def build_method(name: str, config: TrainConfig, action_dim: int, horizon: int) -> Method:
-    if name not in METHODS:
+    if name not in METHOD_NAMES:
         raise MethodUnavailable(f"unknown method {name!r} (choose from {', '.join(METHODS)})")
-    return METHODS[name](config, action_dim, horizon)
+    return METHODS[cast(MethodName, name)](config, action_dim, horizon)

@@ -1,12 +1,12 @@
 """Serve the feature points that move most: per-point weights fitted on training episodes, no labels.
 
-A trained DPN latent on the reacher is a linear code of the arm (docs/method.md, finding 25): each
-feature point follows some point of it, and between two poses no point of a 2-link arm moves
-farther than the elbow or the fingertip, the fingertip most often (finding 15). Weighting each
-point by (its mean displacement per step / the largest one)^power makes the served distance lean on
-the points that move most per action, the end effector's, with nothing but the training images
-(finding 28). The weights live in the exported encoder (`EncoderConfig.point_weights`); training
-itself never sees them.
+A trained DPN latent on the reacher is a linear code of the arm (docs/ablations/latent_shape.md):
+each feature point follows some point of it, and between two poses no point of a 2-link arm moves
+farther than the elbow or the fingertip, the fingertip most often (docs/ablations/point_norms.md).
+Weighting each point by (its mean displacement per step / the largest one)^power makes the served
+distance lean on the points that move most per action, the end effector's, with nothing but the
+training images (docs/ablations/motion_weights.md). The weights live in the exported encoder
+(`EncoderConfig.point_weights`); training itself never sees them.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from metric.encoder import ConvSoftArgmaxEncoder, EncoderConfig
-from trainer.metric_scores import embed
+from trainer.rank_scores import embed
 
 FIT_EPISODES = 400
 """Training episodes whose steps measure each point's motion (all of them when there are fewer)."""

@@ -7,7 +7,6 @@ never a pickle, so a run folder is as safe to open as a model version.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import os
 from collections import defaultdict
@@ -20,7 +19,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from metric.encoder import EncoderConfig
-from trainer.config import TrainConfig
+from trainer.config import TrainConfig, UsageError, config_dict  # the last two also imported from here
 from trainer.methods import Method
 
 STATE_TENSORS = "state.safetensors"
@@ -38,19 +37,9 @@ RESUME_FREE_FIELDS = {
 SCHEDULES = (("plan_points", "plan_points_from", "plan_points_gate"),)
 
 
-class UsageError(Exception):
-    """Bad input to `dpn train`: printed as one line, exit code 2."""
-
-
 def _idle_until(step: int, config: dict[str, Any], defaults: dict[str, Any], value: str, start: str) -> bool:
     """Whether a schedule (`value` set from step `start` on) had no effect on steps 0 .. step-1."""
     return not config.get(value, defaults[value]) or int(config.get(start, defaults[start])) >= step
-
-
-def config_dict(config: TrainConfig) -> dict[str, Any]:
-    data = dataclasses.asdict(config)
-    data["encoder"] = config.encoder.to_dict()
-    return json.loads(json.dumps(data, default=str))
 
 
 class CsvLog:

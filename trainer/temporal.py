@@ -1,4 +1,4 @@
-"""Temporal distance: an encoder whose served distance counts the steps from o to g (docs/method.md).
+"""Temporal distance: an encoder whose served distance counts the steps from o to g (docs/temporal.md).
 
 The value of reaching g from o is V(o, g) = -d(f(o), f(g)), with d the served distance itself
 (`metric.reward.distance`: the Huber loss summed over latent dims, the manifest's delta), so what
@@ -16,7 +16,7 @@ random training episode. Episodes are short (reacher: 10 steps), so only the ran
 distances longer than one episode: their TD targets chain through states that several episodes
 share (TD stitching). What no action changes within an episode (the reacher's block) makes every
 goal from another episode unreachable, so d ranks such content above everything else
-(docs/method.md, "Temporal distance": it wins with the block fixed, as in an RL task, and loses
+(docs/ablations/temporal.md, "Reacher against DPN": it wins with the block fixed, as in an RL task, and loses
 across episodes).
 """
 

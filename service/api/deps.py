@@ -20,15 +20,15 @@ from service.errors import ServiceError
 from service.goal_ops import check_token
 from service.goals import GoalStore
 from service.inference import Inference
-from service.metrics import Metrics
 from service.registry import Registry, ServedVersion
 from service.settings import Settings
+from service.telemetry import Metrics
 
 M = TypeVar("M", bound=BaseModel)
 
 
 @dataclass
-class Service:
+class ServiceState:
     """The parts one running service is made of (held in app.state.service)."""
 
     settings: Settings
@@ -38,14 +38,14 @@ class Service:
     inference: Inference
 
 
-async def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> ServiceState:
     # async on purpose: FastAPI runs a plain-def dependency in its thread pool, which cost every
     # request a thread hand-off (about 0.5 ms here; bench/rl.py).
-    service: Service = request.app.state.service
+    service: ServiceState = request.app.state.service
     return service
 
 
-ServiceDep = Annotated[Service, Depends(get_service)]
+ServiceDep = Annotated[ServiceState, Depends(get_service)]
 
 
 # As a dependency it puts the bearer scheme into the OpenAPI (securitySchemes, and `security` on each
@@ -84,7 +84,7 @@ QueryVersion = Annotated[
 QueryGoalId = Annotated[GoalIdStr | None, Query(description="registered goal (npy bodies)")]
 
 
-async def resolve(service: Service, model: str | None, version: int | None) -> ServedVersion:
+async def resolve(service: ServiceState, model: str | None, version: int | None) -> ServedVersion:
     """The version a request runs on; a pinned version that must be loaded first is loaded off the loop."""
     served = service.registry.resolve_loaded(model, version)
     if served is None:

@@ -16,7 +16,7 @@ from service.echo import echo
 from service.settings import Settings
 
 GOAL_WRITES = (("/v1/goals/{goal_id}", "put"), ("/v1/goals/{goal_id}", "delete"))
-BATCHES = ("/v1/embed", "/v1/reward")
+BATCHES = ("/v1/embed", "/v1/reward", "/v1/points")
 
 
 def settings_aware_openapi(app: FastAPI, settings: Settings) -> Callable[[], dict[str, Any]]:

@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from client_helpers import NAMESPACE, Service, start
-from service_helpers import make_repo, wait_until
+from tests.utils.clients import NAMESPACE, RunningService, start
+from tests.utils.service import make_repo, wait_until
 
 
 @pytest.fixture(scope="module")
-def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningService]:
     repo = make_repo(tmp_path_factory.mktemp("clients"))
     context, endpoint = start(repo)
     with context as server:
@@ -26,11 +22,11 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
             httpx.post(
                 f"{server.url}/v1/models/reacher/activate", json={"version": version}, headers=server.admin()
             )
-        yield Service(server, repo, endpoint, NAMESPACE)
+        yield RunningService(server, repo, endpoint, NAMESPACE)
 
 
 @pytest.fixture(scope="module")
-def zclient(service: Service) -> Iterator[Any]:
+def zclient(service: RunningService) -> Iterator[Any]:
     from clients.zenoh_client import ZenohRewardClient
 
     client = ZenohRewardClient([service.endpoint], namespace=service.namespace, model="reacher")

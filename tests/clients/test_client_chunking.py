@@ -7,33 +7,33 @@ from typing import Any
 
 import numpy as np
 import pytest
-from client_helpers import TOKEN, CountingTransport, Service, start
-from service_helpers import MODEL, direct_embeddings, images, make_repo, wait_until
 
 from clients.http_client import RewardClient
 from clients.results import BadRequest
 from clients.zenoh_client import ZenohRewardClient
+from tests.utils.clients import TOKEN, ActivateAt, CountingTransport, RunningService, start
+from tests.utils.service import MODEL, direct_embeddings, images, make_repo, wait_until
 
 MAX_BATCH = 4
 
 
 @pytest.fixture(scope="module")
-def small(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+def small(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningService]:
     repo = make_repo(tmp_path_factory.mktemp("chunks"))
     context, endpoint = start(repo, max_batch=MAX_BATCH)
     with context as server:
-        yield Service(server, repo, endpoint, "test/clients")
+        yield RunningService(server, repo, endpoint, "test/clients")
 
 
 @pytest.fixture(scope="module")
-def zsmall(small: Service) -> Iterator[ZenohRewardClient]:
+def zsmall(small: RunningService) -> Iterator[ZenohRewardClient]:
     client = ZenohRewardClient([small.endpoint], namespace=small.namespace, model=MODEL)
     wait_until(client.ready, "the service's liveliness token")
     yield client
     client.close()
 
 
-def make_client(small: Service, zsmall: ZenohRewardClient, kind: str, **kwargs: Any) -> Any:
+def make_client(small: RunningService, zsmall: ZenohRewardClient, kind: str, **kwargs: Any) -> Any:
     if kind == "zenoh":
         zsmall.limit.max_batch = kwargs.get("max_batch")  # one session for the module: reset what it learned
         return zsmall
@@ -42,7 +42,7 @@ def make_client(small: Service, zsmall: ZenohRewardClient, kind: str, **kwargs: 
 
 @pytest.mark.parametrize("kind", ["npy", "json", "zenoh"])
 def test_a_big_batch_is_split_learning_max_batch_from_the_413(
-    small: Service, zsmall: ZenohRewardClient, kind: str
+    small: RunningService, zsmall: ZenohRewardClient, kind: str
 ) -> None:
     client = make_client(small, zsmall, kind)
     batch, goal = images(11, seed=1), images(1, seed=2)[0]
@@ -58,7 +58,7 @@ def test_a_big_batch_is_split_learning_max_batch_from_the_413(
     assert len(by_id.distances) == 11 and by_id.version == 2
 
 
-def test_requests_sent_per_batch(small: Service) -> None:
+def test_requests_sent_per_batch(small: RunningService) -> None:
     learned = CountingTransport()
     client = RewardClient(small.url, model=MODEL, transport=learned)
     client.embed(images(10))
@@ -74,7 +74,7 @@ def test_requests_sent_per_batch(small: Service) -> None:
         client.embed(huge)
 
 
-def test_chunks_stay_on_the_version_of_the_first(small: Service) -> None:
+def test_chunks_stay_on_the_version_of_the_first(small: RunningService) -> None:
     transport = CountingTransport()
     client = RewardClient(small.url, model=MODEL, transport=transport, max_batch=MAX_BATCH)
     pinned_later: list[str | None] = []
@@ -88,9 +88,8 @@ def test_chunks_stay_on_the_version_of_the_first(small: Service) -> None:
     assert pinned_later == [None, "2", "2"]  # the first chunk follows the active version; the rest pin it
 
 
-def test_relabel_default_chunk_against_a_small_max_batch(small: Service) -> None:
+def test_relabel_default_chunk_against_a_small_max_batch(small: RunningService) -> None:
     from stable_baselines3 import SAC
-    from test_client_wrappers import ActivateAt
 
     from clients.envs import make_vec_env, register_goal
     from clients.relabel import ReplayRelabeler

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from client_helpers import start
 from PIL import Image
-from service_helpers import MODEL, SIZE, free_port, make_repo
 
 from clients import sac
 from sim.dataset import Dataset
+from tests.utils.clients import start
+from tests.utils.service import MODEL, SIZE, free_port, make_repo
 
 GOAL_DISTANCE = "sim.gym_points:reacher_v5_goal_distance"
 

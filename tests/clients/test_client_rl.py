@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from client_helpers import start
-from service_helpers import MODEL, free_port, make_repo
 from stable_baselines3.common.callbacks import BaseCallback
 
 from clients import sac
+from tests.utils.clients import start
+from tests.utils.service import MODEL, free_port, make_repo
 
 
 class RestartService(BaseCallback):
@@ -121,3 +121,22 @@ def test_evaluation_reports_the_distractor_where_the_env_has_one(
         assert float(column[-1]) == pytest.approx(moved)
     else:
         assert moved is None and set(column) == {""}
+
+
+@pytest.mark.parametrize(
+    ("changes", "flag"),
+    [
+        ({"train_freq": 0}, "--train-freq"),
+        ({"gradient_steps": -2}, "--gradient-steps"),
+        ({"learning_starts": -1}, "--learning-starts"),
+        ({"eval_episodes": 0}, "--eval-episodes"),
+    ],
+)
+def test_the_sac_options_are_checked_as_flags(changes: dict[str, int], flag: str) -> None:
+    """`dpn rl` and `dpn experiment` share SacOptions' rules, each error naming its flag."""
+    from dpn.experiment_plan import ExperimentConfig, UsageError, make_plan
+
+    with pytest.raises(ValueError, match=f"^{flag}: must be"):
+        sac.check_config(sac.Config(reward="env", **changes))  # type: ignore[arg-type]
+    with pytest.raises(UsageError, match=f"^{flag}: must be"):
+        make_plan(ExperimentConfig(**changes))  # type: ignore[arg-type]

@@ -13,13 +13,14 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from client_helpers import TOKEN, CountingTransport, Service, start
 from PIL import Image
-from service_helpers import MODEL, direct_embeddings, free_port, images, make_repo
 
+from clients.core import ClientCore, RewardSource
 from clients.http_client import RetryPolicy, RewardClient
 from clients.results import BadRequest, Conflict, NotFound, Unauthorized, Unavailable
 from metric.reward import EXPORT_TRANSFORM, HUBER_DELTA, distance, reward_from_distance
+from tests.utils.clients import TOKEN, CountingTransport, RunningService, start
+from tests.utils.service import MODEL, direct_embeddings, free_port, images, make_repo
 
 
 def reference(repo: Any, version: int, batch: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -30,7 +31,7 @@ def reference(repo: Any, version: int, batch: np.ndarray, goal: np.ndarray) -> t
     return reward_from_distance(dist, EXPORT_TRANSFORM).numpy(), dist.numpy()
 
 
-def clients(service: Service, zclient: Any) -> dict[str, Any]:
+def clients(service: RunningService, zclient: Any) -> dict[str, Any]:
     return {
         "npy": RewardClient(service.url, model=MODEL),
         "json": RewardClient(service.url, model=MODEL, encoding="json"),
@@ -39,7 +40,30 @@ def clients(service: Service, zclient: Any) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize("transport", ["npy", "json", "zenoh"])
-def test_embed_and_reward_match_a_local_computation(service: Service, zclient: Any, transport: str) -> None:
+def test_both_transports_are_reward_sources_on_one_core(
+    service: RunningService, zclient: Any, transport: str
+) -> None:
+    from clients.zenoh_client import ZenohRewardClient
+
+    client = clients(service, zclient)[transport]
+    assert isinstance(client, RewardSource) and isinstance(client, ClientCore)
+    # One implementation of the logic both share: only the requests differ by transport.
+    for shared in ("embed", "reward", "models", "model_info", "active_version", "pin", "unpin"):
+        assert (
+            getattr(RewardClient, shared) is getattr(ZenohRewardClient, shared) is getattr(ClientCore, shared)
+        )
+    active = client.active_version()
+    assert client.pin() == active and client.version == active
+    client.pin(1)
+    assert client.embed(images(1)).version == 1
+    client.unpin()
+    assert client.version is None and client.embed(images(1)).version == active
+
+
+@pytest.mark.parametrize("transport", ["npy", "json", "zenoh"])
+def test_embed_and_reward_match_a_local_computation(
+    service: RunningService, zclient: Any, transport: str
+) -> None:
     client = clients(service, zclient)[transport]
     batch, goal = images(5, seed=1), images(1, seed=2)[0]
     active = client.active_version()
@@ -70,7 +94,7 @@ def test_embed_and_reward_match_a_local_computation(service: Service, zclient: A
 
 @pytest.mark.parametrize("transport", ["npy", "json", "zenoh"])
 def test_errors_are_typed_and_carry_the_service_message(
-    service: Service, zclient: Any, transport: str
+    service: RunningService, zclient: Any, transport: str
 ) -> None:
     client = clients(service, zclient)[transport]
     with pytest.raises(NotFound, match="unknown goal_id 'no-such-goal'"):
@@ -84,7 +108,7 @@ def test_errors_are_typed_and_carry_the_service_message(
         client.embed(np.zeros((1, 32, 32, 3), np.float32))
 
 
-def test_goals_are_shared_between_zenoh_and_http(service: Service, zclient: Any) -> None:
+def test_goals_are_shared_between_zenoh_and_http(service: RunningService, zclient: Any) -> None:
     http = RewardClient(service.url, model=MODEL)
     batch, goal, other = images(3, seed=5), images(1, seed=6)[0], images(1, seed=7)[0]
     active = zclient.active_version()
@@ -121,7 +145,7 @@ def test_goals_are_shared_between_zenoh_and_http(service: Service, zclient: Any)
     http.close()
 
 
-def test_admin_calls_need_the_token(service: Service) -> None:
+def test_admin_calls_need_the_token(service: RunningService) -> None:
     with RewardClient(service.url, model=MODEL) as anonymous, pytest.raises(Unauthorized, match="Bearer"):
         anonymous.activate(1)
     with RewardClient(service.url, model=MODEL, token=TOKEN) as admin:
@@ -129,7 +153,7 @@ def test_admin_calls_need_the_token(service: Service) -> None:
         assert admin.activate(active).active == active
 
 
-def test_models_list_versions_with_manifests(service: Service, zclient: Any) -> None:
+def test_models_list_versions_with_manifests(service: RunningService, zclient: Any) -> None:
     for client in (RewardClient(service.url), zclient):
         (info,) = client.models()
         assert info.name == MODEL
@@ -185,7 +209,7 @@ def test_retries_until_the_server_comes_up(tmp_path: Any, caplog: pytest.LogCapt
 
 
 @pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
-def test_node_example_registers_a_goal_and_gets_rewards(service: Service, tmp_path: Any) -> None:
+def test_node_example_registers_a_goal_and_gets_rewards(service: RunningService, tmp_path: Any) -> None:
     batch = images(3, seed=4)
     paths = []
     for i, image in enumerate(batch):

@@ -10,8 +10,6 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from client_helpers import Service
-from service_helpers import MODEL, free_port
 
 from clients import sac
 from clients.envs import make_vec_env, register_goal
@@ -20,6 +18,8 @@ from clients.sim_worker import Config, SimWorker, serve_zenoh
 from clients.worker_vec_env import WorkerError, WorkerVecEnv, local_workers, zenoh_workers
 from clients.wrappers import DistanceRewardVecEnv, ServiceRewardVecEnv
 from metric.zenoh_config import zenoh_config
+from tests.utils.clients import RunningService
+from tests.utils.service import MODEL, free_port
 
 SEED, STEPS, TASK = 7, 53, 3  # past the 50-step time limit: one autoreset per env
 
@@ -58,7 +58,7 @@ def assert_same(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> None
 
 
 @pytest.fixture(scope="module")
-def local(service: Service) -> dict[str, np.ndarray]:
+def local(service: RunningService) -> dict[str, np.ndarray]:
     client = RewardClient(service.url, model=MODEL)
     goal_id = register_goal(client, "reacher", TASK, 32)
     venv = ServiceRewardVecEnv(make_vec_env("reacher", TASK, 32, 4), client, goal_id, version=2)
@@ -74,7 +74,7 @@ def peer(listen: list[str] | None = None, connect: list[str] | None = None) -> A
 
 
 @pytest.fixture()
-def zenoh_worker_keys(service: Service) -> Iterator[tuple[list[str], str]]:
+def zenoh_worker_keys(service: RunningService) -> Iterator[tuple[list[str], str]]:
     """Two `dpn sim-worker`s (in threads), one asking for rewards over HTTP, one over Zenoh."""
     hub = f"tcp/127.0.0.1:{free_port()}"  # worker 0 listens; the learner connects to it
     keys, threads, sessions = ["test/sim/0", "test/sim/1"], [], []
@@ -144,7 +144,7 @@ def test_zenoh_workers_match_local_envs(
         session.close()
 
 
-def test_subprocess_workers_match_local_envs(service: Service, local: dict[str, np.ndarray]) -> None:
+def test_subprocess_workers_match_local_envs(service: RunningService, local: dict[str, np.ndarray]) -> None:
     # One subprocess (each costs seconds of imports on 2 cores); the Zenoh test drives two workers.
     config = Config(
         env="reacher", task=TASK, n_envs=4, reward=service.url, model=MODEL, version=2, image_size=32

@@ -11,16 +11,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from client_helpers import TOKEN, CountingTransport, Service, start
-from service_helpers import MODEL, free_port, make_repo
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
 
 from clients.envs import make_vec_env, register_goal
 from clients.http_client import RetryPolicy, RewardClient
 from clients.relabel import ReplayRelabeler
 from clients.wrappers import ServiceReward, ServiceRewardVecEnv
 from metric.reward import RewardTransform
+from tests.utils.clients import TOKEN, ActivateAt, CountingTransport, RunningService, start
+from tests.utils.service import MODEL, free_port, make_repo
 
 TASK = 5
 
@@ -33,7 +32,7 @@ def served_rewards(metrics: str) -> int:
     return int(sum(float(m.group(1)) for line in metrics.splitlines() if (m := pattern.match(line))))
 
 
-def test_one_batched_request_per_vector_step_with_terminal_frames(service: Service) -> None:
+def test_one_batched_request_per_vector_step_with_terminal_frames(service: RunningService) -> None:
     transport = CountingTransport()
     client = RewardClient(service.url, model=MODEL, transport=transport)
     goal_id = register_goal(client, "reacher", TASK, 32)
@@ -66,7 +65,7 @@ def test_one_batched_request_per_vector_step_with_terminal_frames(service: Servi
     venv.close()
 
 
-def test_gymnasium_wrapper_rewards_its_frame(service: Service) -> None:
+def test_gymnasium_wrapper_rewards_its_frame(service: RunningService) -> None:
     client = RewardClient(service.url, model=MODEL)
     goal_id = register_goal(client, "reacher", TASK, 32)
     env = ServiceReward(gym.make("dpn/Reacher-v0", task=TASK, image_size=32), client, goal_id)
@@ -95,22 +94,9 @@ def test_gymnasium_wrapper_rewards_its_frame(service: Service) -> None:
         ServiceReward(paper.env, client, goal_id, transform="exp")  # type: ignore[arg-type]
 
 
-class ActivateAt(BaseCallback):
-    """Makes `version` active on the service once the learner has taken `at` env steps."""
-
-    def __init__(self, client: RewardClient, at: int, version: int) -> None:
-        super().__init__()
-        self.client, self.at, self.version = client, at, version
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps == self.at:
-            self.client.activate(self.version)
-        return True
-
-
 @pytest.mark.parametrize("transform", [None, "paper"])
 def test_pinned_by_default_and_follow_active_relabels_the_replay_buffer(
-    service: Service, transform: RewardTransform | None
+    service: RunningService, transform: RewardTransform | None
 ) -> None:
     admin = RewardClient(service.url, model=MODEL, token=TOKEN)
     goal_id = register_goal(admin, "reacher", TASK, 32)

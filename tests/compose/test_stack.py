@@ -20,7 +20,8 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
-from compose_stack import (
+
+from tests.utils.compose_stack import (
     ROOT,
     TOKEN,
     Stack,

@@ -15,11 +15,11 @@ from urllib.parse import urlparse
 
 import pytest
 import zenoh
-from compose_parse import Invocation, container_ports, invocations, load, mount_for, mounts
-from deploy_helpers import ROOT, Replica, add_version, free_port, wait_until
 
 from dpn.cli import main as cli_main
 from dpn.cli import registry
+from tests.utils.compose_parse import Invocation, container_ports, invocations, load, mount_for, mounts
+from tests.utils.deploy import ROOT, Replica, add_version, free_port, wait_until
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -22,7 +22,12 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from deploy_helpers import (
+
+from clients.http_client import RetryPolicy
+from clients.zenoh_client import ZenohRewardClient
+from metric.wire import encode_png
+from metric.zenoh_config import zenoh_config
+from tests.utils.deploy import (
     MODEL,
     ROOT,
     TOKEN,
@@ -33,11 +38,6 @@ from deploy_helpers import (
     images,
     wait_until,
 )
-
-from clients.http_client import RetryPolicy
-from clients.zenoh_client import ZenohRewardClient
-from metric.wire import encode_png
-from metric.zenoh_config import zenoh_config
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -54,7 +54,7 @@ class Cluster(NamedTuple):
 def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     root = tmp_path_factory.mktemp("replicas")
     repo = root / "models"
-    add_version(repo, seed=0)
+    add_version(repo, MODEL, seed=0)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(
         zenoh_config(
@@ -73,7 +73,11 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     try:
         for replica in replicas:
             wait_until(replica.ready, f"replica {replica.url} to be ready", timeout=90)
-        wait_until(lambda: len(list(router.liveliness().get("dpn/service/*", timeout=2))) == 2, "2 tokens")
+        wait_until(
+            lambda: len(list(router.liveliness().get("dpn/service/*", timeout=2))) == 2,
+            "2 tokens",
+            timeout=60,
+        )
         yield Cluster(repo, endpoint, router, replicas, Reference(repo))
     finally:
         for replica in replicas:
@@ -105,7 +109,7 @@ def test_a_version_dropped_into_the_shared_repository_reaches_every_replica(
     cluster: Cluster, client: ZenohRewardClient
 ) -> None:
     check_reward(cluster, client, seed=1, version=1)
-    assert add_version(cluster.repo, seed=1) == 2  # what `dpn train --repo` does at its end
+    assert add_version(cluster.repo, MODEL, seed=1) == 2  # what `dpn train --repo` does at its end
     for replica in cluster.replicas:
         wait_until(functools.partial(is_active, replica, 2), f"{replica.url} to activate 2", timeout=30)
     for seed in range(2, 6):
@@ -226,7 +230,11 @@ def test_killing_a_replica_under_load_loses_no_request(cluster: Cluster, client:
         np.testing.assert_allclose(distances, want_distances, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(rewards, want_rewards, rtol=1e-4, atol=1e-6)
     # The survivor carries on alone, and its liveliness token is the only one left.
-    wait_until(lambda: len(list(cluster.router.liveliness().get("dpn/service/*", timeout=2))) == 1, "1 token")
+    wait_until(
+        lambda: len(list(cluster.router.liveliness().get("dpn/service/*", timeout=2))) == 1,
+        "1 token",
+        timeout=60,
+    )
     check_reward(cluster, client, seed=5000, version=1)
     assert survivor.ready()
     print(f"retried queries: {client.queries - queries_before - len(results) - 1}")

@@ -8,9 +8,9 @@ import sys
 
 import pytest
 import zenoh
-from deploy_helpers import ROOT, free_port, wait_until
 
 from metric.zenoh_config import zenoh_config
+from tests.utils.deploy import ROOT, free_port, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 

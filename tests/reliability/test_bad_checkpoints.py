@@ -15,11 +15,11 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
-from service_helpers import CONFIG, MODEL, images, make_repo, running, settings_for, wait_until
 
 from metric.checkpoint import MANIFEST, WEIGHTS, list_versions, read_manifest, sha256_file, version_path
 from metric.encoder import EncoderConfig, build_encoder
 from metric.wire import NPY_MEDIA_TYPE, encode_npy
+from tests.utils.service import CONFIG, MODEL, images, make_repo, running, settings_for, wait_until
 
 
 class Bomb:

@@ -16,10 +16,10 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 import httpx
-from reliability_helpers import start_serve, stop
-from service_helpers import MODEL, TOKEN, images, make_repo, wait_until
 
 from clients.http_client import RetryPolicy, RewardClient
+from tests.utils.reliability import start_serve, stop
+from tests.utils.service import MODEL, TOKEN, images, make_repo, wait_until
 
 
 def tree_digest(repo: Path) -> dict[str, str]:

@@ -11,17 +11,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from service_helpers import (
-    cycle_versions,
-    direct_rewards,
-    free_port,
-    images,
-    make_repo,
-    possible_versions,
-    running,
-    settings_for,
-    zenoh_peer,
-)
 
 from metric.wire import (
     NPY_MEDIA_TYPE,
@@ -32,6 +21,17 @@ from metric.wire import (
     encode_frames,
     encode_npy,
     encode_png,
+)
+from tests.utils.service import (
+    cycle_versions,
+    direct_rewards,
+    free_port,
+    images,
+    make_repo,
+    possible_versions,
+    running,
+    settings_for,
+    zenoh_peer,
 )
 
 CLIENTS = 8

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from service_helpers import SIZE, free_port, images, make_repo, running, settings_for, zenoh_peer
 
 from metric.wire import FRAME_HEADER, FRAME_MAGIC, decode_frames, encode_frames
+from tests.utils.service import SIZE, free_port, images, make_repo, running, settings_for, zenoh_peer
 
 
 def header(

@@ -16,7 +16,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from service_helpers import TOKEN, images, make_repo, pngs, running, settings_for
+
+from tests.utils.service import TOKEN, images, make_repo, pngs, running, settings_for
 
 pytest.importorskip("schemathesis")
 

@@ -12,10 +12,10 @@ from urllib.parse import urlparse
 
 import httpx
 import pytest
-from reliability_helpers import raw_request
-from service_helpers import Server, images, make_repo, running, settings_for
 
 from metric.wire import NPY_MEDIA_TYPE, encode_npy
+from tests.utils.reliability import raw_request
+from tests.utils.service import Server, images, make_repo, running, settings_for
 
 LIMIT = 256 << 10
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_helpers import Server, make_repo, running, settings_for
+
+from tests.utils.service import Server, make_repo, running, settings_for
 
 
 @pytest.fixture(scope="module")

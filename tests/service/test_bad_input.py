@@ -12,9 +12,9 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
-from service_helpers import MODEL, SIZE, Server, images, pngs
 
 from metric.wire import NPY_MEDIA_TYPE, encode_npy, encode_png
+from tests.utils.service import MODEL, SIZE, Server, images, pngs
 
 NPY = {"Content-Type": NPY_MEDIA_TYPE}
 

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from service_helpers import MODEL, Server, direct_embeddings, images, pngs, running, settings_for
 
 from metric.checkpoint import load_version, version_path
 from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy
 from service.batcher import Batcher
-from service.metrics import Metrics
 from service.registry import ServedVersion
+from service.telemetry import Metrics
+from tests.utils.service import MODEL, Server, direct_embeddings, images, pngs, running, settings_for
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,11 @@ import sqlite3
 from pathlib import Path
 
 import numpy as np
-from service_helpers import TOKEN, images, make_repo, pngs, running, settings_for
 
 from metric.wire import decode_png, encode_png
 from service.app import build_service
 from service.goals import SCHEMA, GoalStore
+from tests.utils.service import TOKEN, images, make_repo, pngs, running, settings_for
 
 
 def test_goals_survive_a_restart(tmp_path: Path) -> None:

@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from service_helpers import (
+
+from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy, encode_png
+from tests.utils.service import (
     MODEL,
     Server,
     add_version,
@@ -22,8 +24,6 @@ from service_helpers import (
     settings_for,
     wait_until,
 )
-
-from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy, encode_png
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from service_helpers import (
+
+from metric.wire import NPY_MEDIA_TYPE, decode_npy, decode_png, encode_npy, encode_png
+from service.app import create_app
+from tests.utils.service import (
     MODEL,
     SIZE,
     Server,
@@ -18,9 +21,6 @@ from service_helpers import (
     pngs,
     settings_for,
 )
-
-from metric.wire import NPY_MEDIA_TYPE, decode_npy, decode_png, encode_npy, encode_png
-from service.app import create_app
 
 NPY = {"Content-Type": NPY_MEDIA_TYPE}
 

@@ -12,7 +12,13 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from service_helpers import (
+
+from metric.checkpoint import load_version, version_path
+from metric.wire import FRAME_MEDIA_TYPE, decode_attachment, decode_frames, encode_frames
+from service.batcher import Batcher
+from service.registry import ServedVersion
+from service.telemetry import Metrics
+from tests.utils.service import (
     MODEL,
     Server,
     cycle_versions,
@@ -23,12 +29,6 @@ from service_helpers import (
     zenoh_peer,
     zenoh_service,
 )
-
-from metric.checkpoint import load_version, version_path
-from metric.wire import FRAME_MEDIA_TYPE, decode_attachment, decode_frames, encode_frames
-from service.batcher import Batcher
-from service.metrics import Metrics
-from service.registry import ServedVersion
 
 NS = "test/inline"
 

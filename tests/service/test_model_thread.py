@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from service_helpers import MODEL, add_version, images, make_repo, pngs, wait_until, zenoh_service
 
 from metric.wire import FRAME_MEDIA_TYPE, encode_frames
 from service.batcher import Batcher
-from service.metrics import Metrics
+from service.telemetry import Metrics
+from tests.utils.service import MODEL, add_version, images, make_repo, pngs, wait_until, zenoh_service
 
 
 @pytest.fixture()

@@ -9,7 +9,9 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
-from service_helpers import (
+
+from metric.checkpoint import version_path
+from tests.utils.service import (
     MODEL,
     Server,
     add_version,
@@ -22,8 +24,6 @@ from service_helpers import (
     settings_for,
     wait_until,
 )
-
-from metric.checkpoint import version_path
 
 PIN_IDLE_S = 2.0  # long enough that a loaded machine's pauses don't free 1's slot mid-test
 

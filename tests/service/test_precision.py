@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from service_helpers import MODEL, direct_embeddings, images, make_repo, pngs, running, settings_for
 
 from metric.checkpoint import load_version, version_path
 from service.served import ServedVersion
+from tests.utils.service import MODEL, direct_embeddings, images, make_repo, pngs, running, settings_for
 
 
 @pytest.fixture(scope="module")

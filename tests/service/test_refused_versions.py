@@ -11,7 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import save_file
-from service_helpers import (
+
+from metric.checkpoint import MANIFEST, WEIGHTS, list_versions, sha256_file, version_path
+from metric.encoder import build_encoder
+from tests.utils.service import (
     CONFIG,
     MODEL,
     Server,
@@ -23,9 +26,6 @@ from service_helpers import (
     settings_for,
     wait_until,
 )
-
-from metric.checkpoint import MANIFEST, WEIGHTS, list_versions, sha256_file, version_path
-from metric.encoder import build_encoder
 
 
 class Bomb:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from service_helpers import (
+from metric.checkpoint import MANIFEST, WEIGHTS, list_versions, version_path
+from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy
+from tests.utils.service import (
     MODEL,
     add_version,
     direct_embeddings,
@@ -15,9 +17,6 @@ from service_helpers import (
     settings_for,
     wait_until,
 )
-
-from metric.checkpoint import MANIFEST, WEIGHTS, list_versions, version_path
-from metric.wire import NPY_MEDIA_TYPE, decode_npy, encode_npy
 
 NPY = {"Content-Type": NPY_MEDIA_TYPE, "Accept": NPY_MEDIA_TYPE}
 

@@ -10,7 +10,6 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from service_helpers import MODEL, Server, add_version, direct_rewards, images, pngs, zenoh_service
 
 from metric.reward import RewardTransform
 from metric.wire import (
@@ -23,6 +22,7 @@ from metric.wire import (
     encode_npy,
     encode_png,
 )
+from tests.utils.service import MODEL, Server, add_version, direct_rewards, images, pngs, zenoh_service
 
 NS = "test/transform"
 # Version 1 as exported before the field existed would be served: the paper's -exp(d); version 2

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_helpers import MODEL, TOKEN, free_port, images, make_repo, pngs, wait_until, zenoh_peer
 
 from metric.wire import decode_frames, encode_frames
 from service import serve
+from tests.utils.service import MODEL, TOKEN, free_port, images, make_repo, pngs, wait_until, zenoh_peer
 
 
 def test_dpn_serve_reads_flags_and_environment(tmp_path: Path) -> None:

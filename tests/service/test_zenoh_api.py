@@ -9,7 +9,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from service_helpers import (
+
+from metric.wire import FRAME_MEDIA_TYPE, decode_frames, encode_attachment, encode_frames, encode_png
+from tests.utils.service import (
     MODEL,
     Server,
     direct_embeddings,
@@ -18,8 +20,6 @@ from service_helpers import (
     make_repo,
     zenoh_service,
 )
-
-from metric.wire import FRAME_MEDIA_TYPE, decode_frames, encode_attachment, encode_frames, encode_png
 
 NS = "test/dpn"
 

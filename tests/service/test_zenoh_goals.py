@@ -8,16 +8,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from service_helpers import (
-    SIZE,
-    TOKEN,
-    Server,
-    direct_rewards,
-    images,
-    make_repo,
-    pngs,
-    zenoh_service,
-)
 
 from metric.wire import (
     FRAME_MEDIA_TYPE,
@@ -27,6 +17,16 @@ from metric.wire import (
     encode_attachment,
     encode_frames,
     encode_npy,
+)
+from tests.utils.service import (
+    SIZE,
+    TOKEN,
+    Server,
+    direct_rewards,
+    images,
+    make_repo,
+    pngs,
+    zenoh_service,
 )
 
 NS = "test/goals"

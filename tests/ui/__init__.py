@@ -1,0 +1,1 @@
+"""Tests of the ops console (/ui) and the API routes it is built on."""
