@@ -20,7 +20,8 @@ if TYPE_CHECKING:
 
 TRAIN_JOB = "job.json"  # <out>/train/<method>/job.json: the TrainConfig `dpn train --config` runs
 # Training-config fields that say where a run lives, not what it learns: ignored when reusing a model.
-LOCATION_FIELDS = {"repo", "out", "name", "data", "threads", "device", "resume"}
+# fail_fast_fraction only decides whether a run that learns nothing stops early; an exported one ran on.
+LOCATION_FIELDS = {"repo", "out", "name", "data", "threads", "device", "resume", "fail_fast_fraction"}
 _MISSING = object()
 
 

@@ -6,6 +6,8 @@ actions, keeping the T+1 frames around them. Uniform actions are each env's rand
 paper's appendix: random torques (reacher), random end-effector velocities (pusher), a random gripper
 position at each step (rope: the action is where the gripper goes). Episode i is generated from
 `SeedSequence([seed, i])` alone, so a dataset is the same whatever the number of workers.
+`--action-repeat K` holds each action for K env steps and records it once (sim/episode.py); at the
+end the data check (sim/data_check.py) says whether the frames show the actions.
 
 `--env gym:<id>` collects from any registered gymnasium env instead, through `sim.gym_env.GymSource`
 (uniform actions over its Box action space, stored scaled to [-1, 1]; its observation as the state;
@@ -38,7 +40,10 @@ from sim.dataset import (
     check_size_flag,
     write_shard,
 )
-from sim.gym_env import MAX_ATTEMPTS, PREFIX, EpisodeEnded, GymSource, GymSpec, parse_env_kwargs
+from sim.episode import collect_episode, episode_rngs
+from sim.gym_env import PREFIX, GymSource, GymSpec, parse_env_kwargs
+
+__all__ = ["CollectConfig", "collect", "collect_episode", "episode_rngs", "main"]
 
 SEEDING = "episode i: SeedSequence([seed, i]).spawn(2) -> (reset seed, action generator)"
 
@@ -91,6 +96,8 @@ class CollectConfig:
     """gym:<id> only: the renderer's camera, by name or integer id (MuJoCo envs)"""
     true_pos: str | None = None
     """gym:<id> only: module:function of the unwrapped env returning {name: 2-D or 3-D point}, for eval"""
+    action_repeat: int = 1
+    """hold each random action for this many env steps, recorded once (frames: every K-th; docs/data.md)"""
     seed: int = 0
     """base seed; episode i depends only on (seed, i)"""
     workers: int = 1
@@ -112,6 +119,7 @@ class _ShardJob:
     gym: GymSpec | None
     seed: int
     length: int
+    action_repeat: int
     start: int
     stop: int
     index: int
@@ -138,57 +146,11 @@ def _close_envs() -> None:
         _ENV_CACHE.popitem()[1].close()
 
 
-def episode_rngs(seed: int, index: int, attempt: int = 0) -> tuple[int, np.random.Generator]:
-    """(reset seed, action generator) of episode `index`: derived from (seed, index) only.
-
-    `attempt` > 0 redraws an episode that a gym env ended early, still reproducibly."""
-    entropy = [seed, index] if attempt == 0 else [seed, index, attempt]
-    env_seq, action_seq = np.random.SeedSequence(entropy).spawn(2)
-    return int(env_seq.generate_state(1)[0]), np.random.default_rng(action_seq)
-
-
-def collect_episode(env: Any, seed: int, index: int, length: int) -> dict[str, np.ndarray]:
-    """One episode of uniformly random actions: T actions and the T+1 frames, states and positions.
-
-    Our envs never end an episode early; a gym env that does (EpisodeEnded) gets the episode redrawn
-    from the next attempt's seed, since a dataset's episodes all have T actions."""
-    for attempt in range(MAX_ATTEMPTS):
-        try:
-            return _episode(env, *episode_rngs(seed, index, attempt), length)
-        except EpisodeEnded:
-            continue
-    raise ValueError(
-        f"--length {length}: the env ended {MAX_ATTEMPTS} random episodes (index {index}) before "
-        "their last action; collect shorter episodes"
-    )
-
-
-def _episode(env: Any, reset_seed: int, rng: np.random.Generator, length: int) -> dict[str, np.ndarray]:
-    env.reset(seed=reset_seed)
-    space = env.action_space
-    actions = rng.uniform(space.low, space.high, size=(length, *space.shape)).astype(np.float32)
-    frames, states, true_pos = [env.render()], [env.state()], [env.true_positions()]
-    for action in actions:
-        env.step(action)
-        frames.append(env.render())
-        states.append(env.state())
-        true_pos.append(env.true_positions())
-    episode = {
-        "images": np.stack(frames),
-        "actions": actions,
-        "states": np.stack(states).astype(np.float32),
-        **{name: np.asarray(value, dtype=np.float32) for name, value in env.episode_extras().items()},
-    }
-    if true_pos[0] is not None:  # a gym env without --true-pos has none
-        episode["true_pos"] = np.stack(true_pos).astype(np.float32)
-    return episode
-
-
 def _collect_shard(job: _ShardJob, progress: Callable[[int], None] | None = None) -> ShardInfo:
     env = _env(job.env_id, job.env_kwargs, job.gym)
     episodes = []
     for index in range(job.start, job.stop):
-        episodes.append(collect_episode(env, job.seed, index, job.length))
+        episodes.append(collect_episode(env, job.seed, index, job.length, job.action_repeat))
         if progress is not None:
             progress(1)
     arrays = {name: np.stack([ep[name] for ep in episodes]) for name in episodes[0]}
@@ -231,6 +193,7 @@ def _validate(cfg: CollectConfig) -> None:
     for flag, value, low in (
         ("--episodes", cfg.episodes, 1),
         ("--length", cfg.length, 1),
+        ("--action-repeat", cfg.action_repeat, 1),
         ("--workers", cfg.workers, 1),
         ("--shard-episodes", cfg.shard_episodes, 1),
         ("--seed", cfg.seed, 0),
@@ -271,6 +234,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
                 gym,
                 cfg.seed,
                 cfg.length,
+                cfg.action_repeat,
                 start,
                 min(start + cfg.shard_episodes, cfg.episodes),
                 i,
@@ -328,6 +292,7 @@ def _own_meta(cfg: CollectConfig) -> tuple[dict[str, Any], str, dict[str, Any]]:
         "true_pos_names": list(probe.TRUE_POS_NAMES),
         "dt": float(probe.dt),
         "seed": cfg.seed,
+        "action_repeat": cfg.action_repeat,  # env steps per recorded step; a dataset without it: 1
         "shard_episodes": cfg.shard_episodes,
         "policy": DEFAULTS[cfg.env].policy,
         "seeding": SEEDING,
@@ -350,6 +315,7 @@ def _gym_meta(cfg: CollectConfig, gym: GymSpec) -> tuple[dict[str, Any], str, di
         "length": cfg.length,
         "image_size": cfg.size,
         "seed": cfg.seed,
+        "action_repeat": cfg.action_repeat,  # env steps per recorded step; a dataset without it: 1
         "shard_episodes": cfg.shard_episodes,
         "policy": GYM_DEFAULTS.policy,
         "seeding": SEEDING
@@ -386,4 +352,7 @@ def main(argv: list[str]) -> int:
         f"{_human_bytes(s['bytes'])} on disk, {s['seconds']:.1f} s "
         f"({s['frames'] / s['seconds']:.0f} frames/s)"
     )
+    from sim.data_check import print_check
+
+    print_check(Path(s["path"]))
     return 0

@@ -50,6 +50,8 @@ class ImportConfig:
     recording is cut into consecutive windows of this many actions (a shorter tail is dropped)"""
     shard_episodes: int = 250
     """episodes per shard file"""
+    action_repeat: int | None = None
+    """env steps each recorded action was held for, recorded in the manifest (None: not known, read as 1)"""
     overwrite: bool = False
     """replace `out` if it already holds a dataset"""
 
@@ -176,6 +178,8 @@ def import_folder(cfg: ImportConfig) -> dict[str, Any]:
         raise ValueError(f"--shard-episodes must be >= 1, got {cfg.shard_episodes}")
     if cfg.length is not None and cfg.length < 1:
         raise ValueError(f"--length must be >= 1, got {cfg.length}")
+    if cfg.action_repeat is not None and cfg.action_repeat < 1:
+        raise ValueError(f"--action-repeat must be >= 1, got {cfg.action_repeat}")
     check_size_flag(cfg.size)
     out = (Path("data") / src.resolve().name if cfg.out is None else cfg.out).resolve()
     check_overwrite(out, cfg.overwrite)
@@ -235,6 +239,7 @@ def import_folder(cfg: ImportConfig) -> dict[str, Any]:
         "true_pos_dim": int(stacked["true_pos"].shape[3]) if true_pos else None,
         "dt": float(meta["dt"]) if "dt" in meta else None,
         "seed": None,
+        **({"action_repeat": cfg.action_repeat} if cfg.action_repeat is not None else {}),
         "shard_episodes": cfg.shard_episodes,
         "policy": str(meta.get("policy", "recorded elsewhere (see source)")),
         "description": str(meta.get("description", "")),
@@ -267,4 +272,7 @@ def main(argv: list[str]) -> int:
         f"wrote {s['path']}: {s['episodes']} episodes from {s['recordings']} recordings "
         f"({s['dropped_actions']} trailing actions dropped), {s['seconds']:.1f} s"
     )
+    from sim.data_check import print_check
+
+    print_check(Path(s["path"]))
     return 0

@@ -24,7 +24,20 @@ from trainer.train import parse_config, resolve_for_dataset
 
 FIXTURES = Path(__file__).parent / "fixtures" / "trainer"
 # What `dpn experiment` ignores when it compares a recorded training config with the one it expects.
-LOCATION_FIELDS = {"repo", "out", "name", "data", "threads", "device", "resume", "world_size"}
+LOCATION_FIELDS = {
+    "repo",
+    "out",
+    "name",
+    "data",
+    "threads",
+    "device",
+    "resume",
+    "world_size",
+    "fail_fast_fraction",
+}
+# Options added after the fixtures were recorded, with what a record without them means (their
+# TrainConfig default: the behaviour before they existed).
+ADDED_SINCE_FIXTURES = {"fail_fast_fraction": 0.0}
 
 
 def test_the_recorded_training_config_is_predicted_exactly() -> None:
@@ -36,7 +49,7 @@ def test_the_recorded_training_config_is_predicted_exactly() -> None:
             preset_config("cpu", method), data=Path("data/pusher48"), steps=3000, threads=1
         )
         expected = config_dict(resolve_for_dataset(config, fixture["dataset"]))
-        assert set(expected) == set(recorded) - {"world_size"}, method
+        assert set(expected) == set(recorded) - {"world_size"} | set(ADDED_SINCE_FIXTURES), method
         assert {k: v for k, v in expected.items() if k not in LOCATION_FIELDS} == {
             k: v for k, v in recorded.items() if k not in LOCATION_FIELDS
         }, method
@@ -49,7 +62,13 @@ def test_presets_are_the_values_they_were() -> None:
         for method in METHOD_NAMES:
             # Then preset_config left `method` at dpn; now it names the method it is for.
             expected = {**base, **(before[preset][method] if method != "dpn" else {}), "method": method}
-            assert config_dict(preset_config(preset, method)) == expected, (preset, method)
+            now = config_dict(preset_config(preset, method))
+            assert {k: v for k, v in now.items() if k not in ADDED_SINCE_FIXTURES} == expected, (
+                preset,
+                method,
+            )
+    # A preset may turn an added option on (fail-fast: a run that learns never trips it, cpu.toml).
+    assert preset_config("cpu").fail_fast_fraction == 0.3 and preset_config("tiny").fail_fast_fraction == 0.0
 
 
 def test_resolve_for_dataset_fills_what_the_dataset_decides() -> None:
@@ -107,7 +126,7 @@ def test_every_method_name_has_a_factory() -> None:
 def test_train_config_defaults_are_a_valid_record_and_what_they_were() -> None:
     assert config_from_dict(config_dict(TrainConfig())) == TrainConfig()
     before = json.loads((FIXTURES / "defaults.json").read_text())["defaults"]
-    assert config_dict(TrainConfig()) == before
+    assert config_dict(TrainConfig()) == {**before, **ADDED_SINCE_FIXTURES}
 
 
 def test_every_preset_file_sets_every_option_it_decides() -> None:

@@ -276,6 +276,7 @@ class Logs(TrainCallback):
         for key, value in run.val.items():
             self.writer.add_scalar(f"val/{key}", value, run.step)
         self.val_csv.write({"step": run.step, "wall_s": time.monotonic() - run.started, **run.val})
+        self.writer.flush()  # a run that FailFast stops next never reaches on_end's close
 
     def on_end(self, run: TrainRun) -> None:
         self.writer.close()
@@ -342,5 +343,17 @@ class Export(TrainCallback):
 
 def default_callbacks() -> list[TrainCallback]:
     """What `dpn train` runs, in this order: Validation fills run.val before the others read it, the
-    ranks' check comes before the export, and at the end each says what it wrote in the order shown."""
-    return [ProgressBar(), Validation(), FloorWarning(), Logs(), Checkpoint(), RanksAgree(), Export()]
+    logs have the validation's row before FailFast may stop the run (trainer.fail_fast), the ranks'
+    check comes before the export, and at the end each says what it wrote in the order shown."""
+    from trainer.fail_fast import FailFast  # it builds on this module
+
+    return [
+        ProgressBar(),
+        Validation(),
+        FloorWarning(),
+        Logs(),
+        FailFast(),
+        Checkpoint(),
+        RanksAgree(),
+        Export(),
+    ]

@@ -59,7 +59,8 @@ class EncoderOptions(EncoderConfig):
 @dataclass(frozen=True)
 class Args(TrainingOptions, RunOptions):
     """Train a goal metric on a random-interaction dataset and export its encoder to the model repository.
-    The options of a method are listed by `dpn train --method METHOD --help`."""
+    The options of a method are listed by `dpn train --method METHOD --help`. A data check runs first
+    (sim/data_check.py); `--force` trains on a dataset it finds showing no action."""
 
     config: Path | None = None
     """A JSON job file (trainer.config.write_config) to run instead of a preset; flags beside it override it."""
@@ -245,6 +246,8 @@ def check_config(config: TrainConfig) -> None:
         raise UsageError(f"--lr: must be > 0, got {config.lr}")
     if config.huber_delta <= 0:
         raise UsageError(f"--huber-delta: must be > 0, got {config.huber_delta}")
+    if not 0.0 <= config.fail_fast_fraction <= 1.0:
+        raise UsageError(f"--fail-fast-fraction: must be in [0, 1] (0: off), got {config.fail_fast_fraction}")
     if not 0.0 < config.val_fraction < 1.0:
         raise UsageError(f"--val-fraction: must be in (0, 1), got {config.val_fraction}")
     if config.init_from is not None and not (Path(config.init_from) / STATE_JSON).is_file():

@@ -197,6 +197,8 @@ class ValidationOptions:
     """Write the training state every this many steps (and at the end)."""
     floor_warn_fraction: float = 0.5
     """Warn when, past this fraction of the steps, validation action MSE is above 0.9 x the mean-action floor."""
+    fail_fast_fraction: float = 0.0
+    """Stop, state saved, exit 3, when past this fraction of the steps (and step 1000) validation action MSE is above 0.9 x the floor in every dim (0: off)."""
 
 
 # Listed last-first: a dataclass orders the fields of its bases from the last base to the first.

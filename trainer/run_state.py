@@ -28,7 +28,7 @@ RANKS_JSON = "ranks.json"  # every rank's final weight checksums (rank 0 writes 
 # Fields that may differ between a run and its --resume: they say how far and where, not what.
 RESUME_FREE_FIELDS = {
     *("steps", "resume", "init_from", "device", "threads", "nproc", "repo", "name", "out"),
-    *("val_every", "log_every", "save_every", "floor_warn_fraction"),
+    *("val_every", "log_every", "save_every", "floor_warn_fraction", "fail_fast_fraction"),
     *("point_motion_power", "reward_transform"),  # how the exported version is served, not how it trains
 }
 # A schedule that starts at a step: (what it sets, the step it starts at, what else delays it). Its fields may differ on

@@ -33,6 +33,7 @@ from trainer.callbacks import CallbackList, TrainCallback, TrainRun, default_cal
 from trainer.cli import check_config, parse_config
 from trainer.config import TrainConfig, UsageError
 from trainer.distributed import SINGLE, LossFn, Rank
+from trainer.fail_fast import FAIL_FAST_EXIT, FailedFast
 from trainer.methods import Method, MethodUnavailable, build_method, to_batch
 from trainer.run_state import load_state, load_weights
 
@@ -203,6 +204,19 @@ def train_rank(
     return run.manifest
 
 
+def check_data(config: TrainConfig, force: bool, rank: Rank = SINGLE) -> None:
+    """sim.data_check's lines; a dataset whose frames show no action dim at all is refused unless
+    `--force` (or `--resume`: that run was started already)."""
+    from sim.data_check import print_check
+
+    report = print_check(Path(config.data or ""), write=distributed.main_log(print, rank))
+    if report is not None and report.verdict == "none" and not (force or config.resume):
+        raise UsageError(
+            "--data: the data check sees no action in the frames (advice above); "
+            "collect again as advised, or pass --force to train anyway"
+        )
+
+
 def run_rank(argv: list[str], spawned: bool = False) -> int:
     """Parse, check and train as the rank the environment names (SINGLE outside torchrun)."""
     rank = SINGLE
@@ -211,8 +225,12 @@ def run_rank(argv: list[str], spawned: bool = False) -> int:
             rank = distributed.from_env()
         except ValueError as exc:
             raise UsageError(f"torchrun environment: {exc}") from exc
+        force = "--force" in argv  # a run-only choice: no config field, so records stay as they were
+        argv = [a for a in argv if a != "--force"]
         config = parse_config(argv)
         check_config(config)
+        if not spawned:  # the spawning process checked it already
+            check_data(config, force, rank)
         if config.nproc > 1 and not spawned:
             if rank.distributed:
                 raise UsageError(
@@ -224,6 +242,9 @@ def run_rank(argv: list[str], spawned: bool = False) -> int:
         if rank.is_main:  # every rank fails alike: one line, not K
             print(f"dpn train: error: {exc}", file=sys.stderr)
         return 2
+    except FailedFast as exc:  # trainer.fail_fast: the state is saved, --resume continues
+        print(f"dpn train: stopped: {exc}", file=sys.stderr)
+        return FAIL_FAST_EXIT
     finally:
         distributed.shutdown()
     return 0
