@@ -183,8 +183,10 @@ def test_find_workers_lists_the_live_sim_workers(cluster: Cluster) -> None:
             # The service's own token (dpn/service/...) is not a worker.
             found = find_workers.wait_for_workers(learner, "dpn/sim", expect=2, wait_s=20, settle_s=0.3)
             assert found == ["dpn/sim/w1", "dpn/sim/w2"]
+            # A few seconds, not fractions: under load one liveliness query can come back empty, and
+            # the last read before the deadline is what the error reports.
             with pytest.raises(TimeoutError, match="2 sim worker"):
-                find_workers.wait_for_workers(learner, "dpn/sim", expect=3, wait_s=0.5, settle_s=0.1)
+                find_workers.wait_for_workers(learner, "dpn/sim", expect=3, wait_s=3.0, settle_s=0.1)
         finally:
             for token in tokens:
                 token.undeclare()
