@@ -79,6 +79,36 @@ def test_true_distance_as_metric_ranks_perfectly_and_noise_ranks_nothing(held_ou
     assert reverse["pairs"] == pytest.approx(-1.0)
 
 
+def test_progress_follows_the_truths_change_and_its_signal_is_in_reward_units(held_out: tuple) -> None:
+    _, _, frames = held_out
+    sets = sample_pair_sets(frames, 500, 5, np.random.default_rng(0))
+    truth = true_distance_fn(frames)
+    n = len(frames.images)
+    perfect = spearman_scores(truth, truth, n, sets)
+    first, second = sets.steps
+    change = [
+        truth(second, np.full_like(second, g)) - truth(first, np.full_like(first, g)) for g in sets.goals
+    ]
+    assert perfect["progress"] == pytest.approx(1.0)
+    assert perfect["progress_signal"] == pytest.approx(np.mean([np.std(c) for c in change]))
+    # Ten times the reward: the same ranks, ten times the signal SAC sees.
+    scaled = spearman_scores(lambda a, b: 10 * truth(a, b), truth, n, sets)
+    assert scaled["progress"] == pytest.approx(1.0)
+    assert scaled["progress_signal"] == pytest.approx(10 * perfect["progress_signal"])
+    # A distance that moves every step but not with the truth: no progress, no signal.
+    noise = np.random.default_rng(2).random(n) * 10 * perfect["progress_signal"]
+    unrelated = spearman_scores(lambda a, b: np.abs(noise[a] - noise[b]), truth, n, sets)
+    assert abs(unrelated["progress"]) < 0.15
+    # (its per-step changes are ~4x the truth's; a hundred transitions leave some covariance by chance)
+    assert abs(unrelated["progress_signal"]) < 0.5 * perfect["progress_signal"]
+    # The truth buried under the same noise: the ranks of the changes suffer, while the signal is the
+    # truth's plus the noise's chance covariance (it adds), not diluted by the noise's size.
+    buried = spearman_scores(lambda a, b: truth(a, b) + np.abs(noise[a] - noise[b]), truth, n, sets)
+    assert 0.1 < buried["progress"] < perfect["progress"] - 0.2
+    expected = perfect["progress_signal"] + unrelated["progress_signal"]
+    assert buried["progress_signal"] == pytest.approx(expected, rel=1e-6)
+
+
 def test_pair_sets_are_what_the_columns_claim(held_out: tuple) -> None:
     _, _, frames = held_out
     sets = sample_pair_sets(frames, 500, 4, np.random.default_rng(3))
@@ -88,6 +118,10 @@ def test_pair_sets_are_what_the_columns_claim(held_out: tuple) -> None:
     assert (frames.episode[first] == frames.episode[second]).all()
     assert set(np.unique(frames.step[second] - frames.step[first])) <= {1, 2, 3}
     assert len(set(sets.goals.tolist())) == 4
+    before, after = sets.steps
+    assert (frames.episode[before] == frames.episode[after]).all()
+    assert (frames.step[after] - frames.step[before] == 1).all()
+    assert len(before) == len(frames.images) // frames.frames_per_episode * (frames.frames_per_episode - 1)
 
 
 def test_encoder_distance_is_the_reward_distance(held_out: tuple) -> None:
@@ -99,7 +133,7 @@ def test_encoder_distance_is_the_reward_distance(held_out: tuple) -> None:
     expected = distance(x[a].flatten(1), x[b].flatten(1), 0.85, "mean").numpy()
     np.testing.assert_allclose(dist(a, b), expected, rtol=1e-5)
     table = spearman_table({"pixel": model}, episodes, val, n_pairs=300, n_goals=2)
-    assert set(table["pixel"]) == {"pairs", "goals", "goals_std", "local"}
+    assert set(table["pixel"]) == {"pairs", "goals", "goals_std", "local", "progress", "progress_signal"}
     assert 0.0 < table["pixel"]["local"] <= 1.0
 
 
@@ -159,7 +193,7 @@ def test_cli_writes_table_json_and_plot(
     dpn_rows = [r["spearman"]["pairs"] for r in report["rows"] if r["method"] == "dpn"]
     assert report["by_method"]["dpn"]["pairs"]["mean"] == pytest.approx(np.mean(dpn_rows))
     for row in report["rows"]:
-        assert set(row["spearman"]) == {"pairs", "goals", "goals_std", "local"}
+        assert set(row["spearman"]) == {"pairs", "goals", "goals_std", "local", "progress", "progress_signal"}
     assert report["split"]["val_fraction"] == 0.25
     assert len(report["trajectories"]["true_distance"]) == 2
     assert (out / "metric_along_trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

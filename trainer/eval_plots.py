@@ -161,18 +161,25 @@ def _fmt(x: float) -> str:
 
 
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Markdown table: one row per metric, the three Spearman columns, latent size and training steps."""
+    """Markdown table: one row per metric, the Spearman and progress columns, latent size and steps trained."""
     lines = [
-        "| method | model | latent dim | steps trained | Spearman pairs | Spearman goals (± over goals) | Spearman local |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| method | model | latent dim | steps trained | Spearman pairs | Spearman goals (± over goals) "
+        "| Spearman local | progress | progress signal |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         s = r["spearman"]
         lines.append(
             f"| {r['method']} | {r['model']} | {r['latent_dim']} | {r['steps_trained']} | {_fmt(s['pairs'])} | "
-            f"{_fmt(s['goals'])} ± {_fmt(s['goals_std'])} | {_fmt(s['local'])} |"
+            f"{_fmt(s['goals'])} ± {_fmt(s['goals_std'])} | {_fmt(s['local'])} | {_fmt(s['progress'])} | "
+            f"{_signal(s['progress_signal'])} |"
         )
     return "\n".join(lines)
+
+
+def _signal(x: float) -> str:
+    # Reward units: pixel distance's signal is ~1e-4 where DPN's is ~0.5, so fixed decimals would show 0.
+    return "n/a" if x is None or math.isnan(x) else f"{x:.2g}"
 
 
 def json_safe(value: Any) -> Any:
@@ -185,7 +192,7 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-COLUMNS = ("pairs", "goals", "local")
+COLUMNS = ("pairs", "goals", "local", "progress", "progress_signal")
 
 
 def method_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -202,11 +209,16 @@ def method_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any
 
 def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
     lines = [
-        "| method | models | Spearman pairs | Spearman goals | Spearman local |",
-        "|---|---:|---:|---:|---:|",
+        "| method | models | Spearman pairs | Spearman goals | Spearman local | progress | progress signal |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for method, s in method_summary(rows).items():
-        cells = " | ".join(f"{_fmt(s[c]['mean'])} ± {_fmt(s[c]['std'])}" for c in COLUMNS)
+        cells = " | ".join(
+            f"{_signal(s[c]['mean'])} ± {_signal(s[c]['std'])}"
+            if c == "progress_signal"
+            else f"{_fmt(s[c]['mean'])} ± {_fmt(s[c]['std'])}"
+            for c in COLUMNS
+        )
         lines.append(f"| {method} | {len(s['models'])} | {cells} |")
     return "\n".join(lines)
 

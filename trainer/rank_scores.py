@@ -2,7 +2,19 @@
 
 The pieces `dpn eval-metric` (trainer/evaluate.py) and the ablation scripts share: held-out frames,
 the pair sets every metric is scored on, metric and true distance functions, the three Spearman
-columns (random pairs, to goal frames, local pairs), and the untrained control encoder.
+columns (random pairs, to goal frames, local pairs), the two progress columns, and the untrained
+control encoder.
+
+The progress columns look at what an RL reward hands the policy: for each goal frame and every
+one-step transition of the held-out episodes, the change of the metric's distance to the goal
+against the change of the true distance (docs/results.md, "Which offline measure predicts RL"):
+
+    progress         Spearman of the two changes: does a step that brings the truth closer bring the
+                     metric closer, whatever else moves? (scale-free)
+    progress signal  cov(change of metric, change of truth) / std(change of truth): the part of the
+                     per-step change of -distance (the neg-distance reward) that true progress
+                     explains, in reward units. SAC's entropy bonus starts at about one unit per
+                     step, so a reward whose signal is far below that is slow to learn from.
 """
 
 from __future__ import annotations
@@ -58,6 +70,7 @@ class PairSets(NamedTuple):
     pairs: tuple[np.ndarray, np.ndarray]
     goals: np.ndarray  # [G]
     local: tuple[np.ndarray, np.ndarray]
+    steps: tuple[np.ndarray, np.ndarray]  # every one-step transition (frame, next frame)
 
 
 def eval_frames(episodes: Mapping[str, np.ndarray], indices: np.ndarray) -> EvalFrames:
@@ -85,7 +98,8 @@ def sample_pair_sets(frames: EvalFrames, n_pairs: int, n_goals: int, rng: np.ran
     episode = local_rng.integers(n // t1, size=n_pairs)
     start = local_rng.integers(0, t1 - gap)
     first = episode * t1 + start
-    return PairSets((a, b), goals, (first, first + gap))
+    before = np.flatnonzero(frames.step < t1 - 1)
+    return PairSets((a, b), goals, (first, first + gap), (before, before + 1))
 
 
 def true_distance(pos_a: np.ndarray, pos_b: np.ndarray) -> np.ndarray:
@@ -127,20 +141,43 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     return float(spearmanr(x, y).statistic)
 
 
+def progress_signal(metric_change: np.ndarray, true_change: np.ndarray) -> float:
+    """cov(metric change, true change) / std(true change); NaN when the truth never changes."""
+    spread = float(np.std(true_change))
+    if spread == 0:
+        return math.nan
+    return float(
+        np.mean((metric_change - metric_change.mean()) * (true_change - true_change.mean())) / spread
+    )
+
+
 def spearman_scores(metric: DistanceFn, truth: DistanceFn, n_frames: int, sets: PairSets) -> dict[str, float]:
-    """The three Spearman columns (and the spread over goals) of one metric."""
-    per_goal = []
+    """The Spearman columns (and the spread over goals) and the progress columns of one metric."""
+    per_goal, progress, signal = [], [], []
     everyone = np.arange(n_frames)
+    first, second = sets.steps
     for g in sets.goals:
-        others = everyone[everyone != g]
-        goal = np.full_like(others, g)
-        per_goal.append(spearman(metric(others, goal), truth(others, goal)))
+        goal = np.full_like(everyone, g)
+        m, t = metric(everyone, goal), truth(everyone, goal)
+        others = everyone != g
+        per_goal.append(spearman(m[others], t[others]))
+        # Changes of the distances to the goal along each transition: what a -distance reward hands SAC.
+        dm, dt = m[second] - m[first], t[second] - t[first]
+        progress.append(spearman(dm, dt))
+        signal.append(progress_signal(dm, dt))
     return {
         "pairs": spearman(metric(*sets.pairs), truth(*sets.pairs)),
         "goals": float(np.mean(per_goal)),
         "goals_std": float(np.std(per_goal)),
         "local": spearman(metric(*sets.local), truth(*sets.local)),
+        "progress": _nanmean(progress),
+        "progress_signal": _nanmean(signal),
     }
+
+
+def _nanmean(values: list[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else math.nan
 
 
 def spearman_table(
