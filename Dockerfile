@@ -42,8 +42,9 @@ ARG PIP_OFFLINE=0
 COPY deploy/wheelhouse/ /wheelhouse/
 COPY pyproject.toml /tmp/
 # Dependencies from pyproject.toml alone, in their own layer: a code change does not reinstall them.
+# The onnx extra too: `dpn serve --runtime auto` serves ONNX Runtime where it is faster (docs/service.md).
 RUN python3 -m venv /opt/venv \
-    && python -c "import tomllib; d = tomllib.load(open('/tmp/pyproject.toml', 'rb')); print('\n'.join(d['project']['dependencies'] + d['build-system']['requires']))" \
+    && python -c "import tomllib; d = tomllib.load(open('/tmp/pyproject.toml', 'rb')); print('\n'.join(d['project']['dependencies'] + d['project']['optional-dependencies']['onnx'] + d['build-system']['requires']))" \
         > /tmp/requirements.txt \
     && if [ "$PIP_OFFLINE" = 1 ]; then \
          pip install --no-index --find-links /wheelhouse "torch==${TORCH_VERSION}" -r /tmp/requirements.txt; \

@@ -83,6 +83,8 @@ services:
       # The HTTP port is published on loopback only, and the sim workers write their goals without the
       # token: goal writes stay open unless asked (the service would close them on its 0.0.0.0 bind).
       DPN_ADMIN_GOAL_WRITES: ${DPN_ADMIN_GOAL_WRITES:-false}
+      # The ONNX exports of the served versions (dpn serve --runtime auto), kept across restarts.
+      DPN_ONNX_CACHE: /state/onnx
     volumes:
       - models:/models:ro
       - state:/state

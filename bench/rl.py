@@ -1,6 +1,6 @@
 """RL benchmark: SAC environment steps/s with the remote reward (HTTP, Zenoh) against the in-process one.
 
-    .venv/bin/python bench/rl.py [--steps 2000] [--repeats 3] [--out bench/results/rl.json]
+    .venv/bin/python bench/rl.py [--steps 2000] [--repeats 3] [--runtime torch|onnx] [--out bench/results/rl.json]
 
 Every row trains SB3 SAC (default hyperparameters, `MlpPolicy` on the state observation) on the same
 reacher task with the same seed, rewarded by the same encoder version (the `cpu` preset architecture,
@@ -9,6 +9,8 @@ random init) against the task's goal image:
   a VecEnv wrapper in this process (the ceiling: no wire, no server);
 - http: `ServiceRewardVecEnv` over `RewardClient` (npy bodies) to `dpn serve` (a subprocess);
 - zenoh: the same wrapper over `ZenohRewardClient`.
+`--runtime onnx` runs every row's encoder on ONNX Runtime: in-process the export the service makes
+(metric/onnx_export.py, service/runtime.py's session options), and `dpn serve --runtime onnx`.
 Each vector step renders `n_envs` frames and sends them in one request. Two phases per run: the first
 `learning_starts` env steps collect with random actions (no gradient updates: the reward's share of the
 step is largest), the rest are SAC proper (one gradient step per vector step). Rows are interleaved and
@@ -32,7 +34,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 import numpy as np
@@ -78,6 +80,8 @@ class Config(SacSchedule):
     """torch threads, in this process and the server."""
     seed: int = 0
     """Seed of SAC and the envs (the same for every row)."""
+    runtime: Literal["torch", "onnx"] = "torch"
+    """What runs the encoder, in this process and in the server alike."""
     learning_starts: int = 800
     """Env steps of random collection before SAC's updates begin (timed as its own phase)."""
     out: Path = Path("bench/results/rl.json")
@@ -87,13 +91,23 @@ class Config(SacSchedule):
 class LocalRewardVecEnv(VecEnvWrapper):
     """`ServiceRewardVecEnv`'s reward computed in this process: the encoder and metric.reward, no wire."""
 
-    def __init__(self, venv: VecEnv, version_dir: Path, goal: np.ndarray) -> None:
+    def __init__(self, venv: VecEnv, version_dir: Path, goal: np.ndarray, runtime: str = "torch") -> None:
         super().__init__(venv)
         loaded = load_version(version_dir)
         self.encoder, self.manifest = loaded.encoder, loaded.manifest
+        self.onnx: Any = None
+        if runtime == "onnx":
+            from metric.onnx_export import ExportKey, cached_export
+            from service.runtime import OnnxRunner
+
+            key = ExportKey(loaded.manifest.weights_sha256, loaded.manifest.input.image_size)
+            exported = cached_export(self.encoder, key, version_dir.parents[2] / "onnx")
+            self.onnx = OnnxRunner(exported.model, torch.get_num_threads())
         self.goal_embedding = self._embed(goal[None])[0]
 
     def _embed(self, images: np.ndarray) -> torch.Tensor:
+        if self.onnx is not None:
+            return torch.from_numpy(self.onnx(images))
         with torch.inference_mode():
             embeddings: torch.Tensor = self.encoder(torch.from_numpy(images))
             return embeddings
@@ -176,7 +190,7 @@ def free_port() -> int:
 
 
 @contextmanager
-def dpn_serve(repo: Path, threads: int) -> Iterator[tuple[str, str]]:
+def dpn_serve(repo: Path, threads: int, runtime: str = "torch") -> Iterator[tuple[str, str]]:
     """`dpn serve` as a subprocess with HTTP and Zenoh on free ports; yields (url, zenoh endpoint)."""
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
@@ -184,7 +198,7 @@ def dpn_serve(repo: Path, threads: int) -> Iterator[tuple[str, str]]:
         sys.executable, "-m", "dpn", "serve", "--repo", str(repo), "--port", str(port),
         "--goals-db", str(repo.parent / "goals.sqlite"), "--zenoh-listen", endpoint, "--no-zenoh-scouting",
         "--namespace", "bench", "--log-level", "warning", "--torch-threads", str(threads),
-        "--poll-interval-s", "0",
+        "--poll-interval-s", "0", "--runtime", runtime, "--onnx-cache", str(repo.parent / "onnx"),
     ]  # fmt: skip
     proc = subprocess.Popen(args, cwd=ROOT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -235,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         config = EncoderConfig(image_size=cfg.image_size, channels=(32, 32, 32, 32), strides=(2, 2, 1, 1))
         save_version(repo, MODEL, build_encoder(config), config, method="dpn")
         goal = goal_image(cfg.env, cfg.task, cfg.image_size)
-        with dpn_serve(repo, cfg.threads) as (url, endpoint):
+        with dpn_serve(repo, cfg.threads, cfg.runtime) as (url, endpoint):
             from clients.zenoh_client import ZenohRewardClient
 
             http = RewardClient(url, model=MODEL)
@@ -246,7 +260,9 @@ def main(argv: list[str] | None = None) -> int:
                 return make_vec_env(cfg.env, cfg.task, cfg.image_size, cfg.n_envs)
 
             makers: dict[str, Callable[[], VecEnv]] = {
-                "in-process": lambda: LocalRewardVecEnv(envs(), version_path(repo, MODEL, 1), goal),
+                "in-process": lambda: LocalRewardVecEnv(
+                    envs(), version_path(repo, MODEL, 1), goal, cfg.runtime
+                ),
                 "http": lambda: ServiceRewardVecEnv(envs(), http, goal_id),
                 "zenoh": lambda: ServiceRewardVecEnv(envs(), zenoh, goal_id),
             }
@@ -281,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     mismatch = {n: float((np.abs(r - local) / np.abs(local)).max()) for n, r in rewards.items()}
     print(
         f"\nSAC on {cfg.env} task {cfg.task}, {cfg.n_envs} envs, {cfg.image_size}px frames, {cfg.steps} steps "
-        f"({cfg.learning_starts} random), median of {cfg.repeats}; load average "
+        f"({cfg.learning_starts} random), runtime {cfg.runtime}, median of {cfg.repeats}; load average "
         f"{info['load_average_start']:.1f} -> {info['load_average_end']:.1f}, {info['seconds']} s\n"
     )
     print(

@@ -1,11 +1,15 @@
 """Serving benchmark: one encoder, from the in-process forward pass (the ceiling) to every wire path.
 
-    .venv/bin/python bench/serve.py [--seconds 2] [--repeats 3] [--no-inline] [--out bench/results/serve.json]
+    .venv/bin/python bench/serve.py [--seconds 2] [--repeats 3] [--no-inline] [--runtimes torch onnx]
+        [--malloc-arenas 0 1] [--out bench/results/serve.json]
 
 Rows, all with the same encoder version (the `cpu` preset architecture, random init) and the same
 torch thread count, in one process tree (this process is the client; servers are subprocesses):
-- ceiling: `encoder(images)` in this process, as the service calls it (uint8 in, float32 out);
-- http-json (base64 PNG), http-npy (binary body and reply), zenoh (DPN tensor frames): `dpn serve`;
+- ceiling: `encoder(images)` in this process, as the service calls it (uint8 in, float32 out), per
+  runtime: torch, and the same version exported to ONNX and run by ONNX Runtime (`onnx`, fp32 only),
+  with the service's session options (metric/onnx_export.py, service/runtime.py);
+- http-json (base64 PNG), http-npy (binary body and reply), zenoh (DPN tensor frames): `dpn serve`
+  with `--runtime torch` or `--runtime onnx`, each row against the ceiling of its own runtime;
 - litserve-png / litserve-npy: the same version behind LitServe (JSON bodies: PNGs, or base64 npy);
 - per precision (fp32, bf16 autocast) and batch size (1, 8, 64): images/s, p50 and p99 latency,
   and the ratio of throughput to the ceiling's at the same batch size and precision;
@@ -43,6 +47,7 @@ from typing import Any
 import numpy as np
 import torch
 import tyro
+from serve_ceiling import Ceiling
 from serve_load import (  # a sibling module: bench/ is on sys.path when run as a script
     Row,
     concurrent_http,
@@ -106,6 +111,11 @@ class Config:
     """Also run the plain-vs-mutual-TLS Zenoh row pair."""
     tls_only: bool = False
     """Run only that pair (no ceiling, HTTP, LitServe or batching rows)."""
+    runtimes: tuple[str, ...] = ("torch", "onnx")
+    """Runtimes of the ceiling and the servers (onnx runs fp32 only: bf16 autocast is torch's)."""
+    malloc_arenas: tuple[int, ...] = (1,)
+    """The servers' --malloc-arenas; several values (e.g. 0 1) run every path once per value, side by
+    side, the path named "<path> arenas=<n>" (0: glibc's default, the service before that setting)."""
     out: Path = Path("bench/results/serve.json")
     """Where the JSON results go."""
 
@@ -113,47 +123,24 @@ class Config:
 # ---------------------------------------------------------------- the benchmark
 
 
-class Ceiling:
-    """`encoder(images)` in this process at each (precision, batch); every measurement is kept."""
-
-    def __init__(self, repo: Path, cfg: Config) -> None:
-        self.encoder = load_version(version_path(repo, "bench", 1)).encoder
-        self.cfg = cfg
-        self.measured: dict[tuple[str, int], list[Row]] = {}
-
-    def measure(self, precision: str, batch: int) -> Row:
-        images = images_of(batch, self.cfg.image_size)
-        bf16 = precision == "bf16"
-
-        def forward() -> np.ndarray:
-            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                return self.encoder(torch.from_numpy(images)).float().numpy()
-
-        row = measure("ceiling", precision, batch, forward, self.cfg.seconds)
-        self.measured.setdefault((precision, batch), []).append(row)
-        return row
-
-    def rows(self) -> list[Row]:
-        """One row per (precision, batch): the median of every measurement of it."""
-        out = []
-        for rows in self.measured.values():
-            med = median_row(rows)
-            med.ratio = 1.0
-            out.append(med)
-        return out
-
-
 def interleaved(
-    ceiling: Ceiling, precision: str, batch: int, repeat: Callable[[], Row], cfg: Config
+    ceiling: Ceiling,
+    precision: str,
+    batch: int,
+    repeat: Callable[[], Row],
+    cfg: Config,
+    runtime: str = "torch",
 ) -> tuple[list[Row], list[Row]]:
     """`repeats` x (the ceiling, then one `repeat` of the row): (the row's repeats, the ceilings).
 
-    Each repeat's ratio is over the ceiling measured just before it, at the same batch and precision.
+    Each repeat's ratio is over the ceiling measured just before it, at the same batch, precision
+    and runtime.
     """
     rows, ceilings = [], []
     for _ in range(cfg.repeats):
-        ceilings.append(ceiling.measure(precision, batch))
+        ceilings.append(ceiling.measure(precision, batch, runtime))
         row = repeat()
+        row.runtime = runtime
         row.ratio = row.images_per_s / ceilings[-1].images_per_s
         rows.append(row)
     return rows, ceilings
@@ -202,8 +189,11 @@ def path_rows(
     precision: str,
     paths: list[str],
     splits: list[Split] | None = None,
+    runtime: str = "torch",
+    suffix: str = "",
 ) -> list[Row]:
-    """Rows of `paths` at every batch size; with `splits`, also where the time of ours goes."""
+    """Rows of `paths` at every batch size; with `splits`, also where the time of ours goes.
+    `suffix` is added to each path's name (a server variant, e.g. " arenas=0")."""
     rows = []
     for batch in cfg.batch_sizes:
         images = images_of(batch, cfg.image_size)
@@ -212,20 +202,22 @@ def path_rows(
             try:
                 server: Sums = {}
                 split = splits is not None and path in ("zenoh", "http-npy")
+                name = path + suffix
                 repeat = (
-                    scraped(path, precision, batch, call, cfg, port, server)
+                    scraped(name, precision, batch, call, cfg, port, server)
                     if split
-                    else partial(measure, path, precision, batch, call, cfg.seconds)
+                    else partial(measure, name, precision, batch, call, cfg.seconds)
                 )
-                reps, ceilings = interleaved(ceiling, precision, batch, repeat, cfg)
+                reps, ceilings = interleaved(ceiling, precision, batch, repeat, cfg, runtime)
                 if splits is not None and split:
-                    splits.append(split_of(path, precision, batch, server, reps, ceilings, model="bench"))
+                    splits.append(split_of(path, precision, batch, server, reps, ceilings, "bench", runtime))
+                    splits[-1].path = name
                 rows.append(median_row(reps, ceilings))
             finally:
                 close()
             # Binary bodies only: the concurrent load generators send npy (LitServe's wrapped in JSON).
             if batch == max(cfg.batch_sizes) and cfg.inflight > 1 and path in PIPELINED:
-                rows.append(pipelined(ceiling, port, session, cfg, precision, path, images))
+                rows.append(pipelined(ceiling, port, session, cfg, precision, path, images, runtime, suffix))
     return rows
 
 
@@ -233,11 +225,19 @@ PIPELINED = ("http-npy", "zenoh", "litserve-npy")
 
 
 def pipelined(
-    ceiling: Ceiling, port: int, session: Any, cfg: Config, precision: str, path: str, images: np.ndarray
+    ceiling: Ceiling,
+    port: int,
+    session: Any,
+    cfg: Config,
+    precision: str,
+    path: str,
+    images: np.ndarray,
+    runtime: str = "torch",
+    suffix: str = "",
 ) -> Row:
     """`path` with `cfg.inflight` requests in flight (one connection or thread each), so that one
     request's transfer overlaps another's forward pass, as a client feeding batches would."""
-    name, batch = f"{path} x{cfg.inflight}", len(images)
+    name, batch = f"{path}{suffix} x{cfg.inflight}", len(images)
 
     def repeat() -> Row:
         if path == "zenoh":
@@ -246,7 +246,12 @@ def pipelined(
             lat, elapsed = concurrent_http(port, path, images, cfg.inflight, cfg.seconds)
         return summarize(name, precision, batch, lat, elapsed)
 
-    return median_row(*interleaved(ceiling, precision, batch, repeat, cfg))
+    return median_row(*interleaved(ceiling, precision, batch, repeat, cfg, runtime))
+
+
+def combinations(cfg: Config) -> list[tuple[str, str]]:
+    """(runtime, precision) pairs to run: every precision on torch, fp32 on ONNX Runtime."""
+    return [(r, p) for r in cfg.runtimes for p in cfg.precisions if r == "torch" or p == "fp32"]
 
 
 def run(cfg: Config) -> dict[str, Any]:
@@ -267,18 +272,32 @@ def run(cfg: Config) -> dict[str, Any]:
         ceiling = Ceiling(repo, cfg)
         served: list[Row] = []
         splits: list[Split] = []
-        for precision in cfg.precisions:
-            with dpn_serve(repo, cfg, precision, max(64, max(cfg.batch_sizes))) as (port, session):
-                served += path_rows(
-                    ceiling, port, session, cfg, precision, ["http-json", "http-npy", "zenoh"], splits
-                )
-            if cfg.litserve:
+        max_batch = max(64, max(cfg.batch_sizes))
+        for runtime, precision in combinations(cfg):
+            with ExitStack() as stack:
+                servers = [
+                    (
+                        arenas,
+                        stack.enter_context(
+                            dpn_serve(repo, cfg, precision, max_batch, None, runtime, arenas)
+                        ),
+                    )
+                    for arenas in cfg.malloc_arenas
+                ]
+                for arenas, (port, session) in servers:
+                    suffix = f" arenas={arenas}" if len(cfg.malloc_arenas) > 1 else ""
+                    served += path_rows(
+                        ceiling, port, session, cfg, precision, ["http-json", "http-npy", "zenoh"],
+                        splits, runtime, suffix,
+                    )  # fmt: skip
+            if cfg.litserve and runtime == "torch":
                 with litserve(repo, cfg, precision, 1) as port:
                     served += path_rows(ceiling, port, None, cfg, precision, ["litserve-png", "litserve-npy"])
+        combos = combinations(cfg)
         order = {
-            (p, b): i for i, (p, b) in enumerate((p, b) for p in cfg.precisions for b in cfg.batch_sizes)
+            (r, p, b): i for i, (r, p, b) in enumerate((r, p, b) for r, p in combos for b in cfg.batch_sizes)
         }
-        rows = sorted(ceiling.rows() + served, key=lambda r: order[(r.precision, r.batch)])
+        rows = sorted(ceiling.rows() + served, key=lambda r: order[(r.runtime, r.precision, r.batch)])
         batching = batching_rows(repo, cfg, ceiling)
         error = bf16_error(repo, cfg)
     info["load_avg_at_end"] = load_avg()
@@ -326,14 +345,14 @@ def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:
     """
     image = images_of(1, cfg.image_size)[0]
     rows: list[Row] = []
-    for precision in cfg.precisions:
+    for runtime, precision in combinations(cfg):
         with ExitStack() as stack:
             dpn = {
-                label: stack.enter_context(dpn_serve(repo, cfg, precision, max_batch))
+                label: stack.enter_context(dpn_serve(repo, cfg, precision, max_batch, None, runtime))
                 for label, max_batch in (("off", 1), ("on", 64))
             }
             lit = {}
-            if cfg.litserve:
+            if cfg.litserve and runtime == "torch":
                 lit = {
                     label: stack.enter_context(litserve(repo, cfg, precision, max_batch))
                     for label, max_batch in (("off", 1), ("on", 16))
@@ -341,7 +360,7 @@ def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:
             runs: dict[str, list[Row]] = {}
             for _ in range(cfg.repeats):
                 for label, batch in (("off", 1), ("on", cfg.clients)):
-                    forward = ceiling.measure(precision, batch)
+                    forward = ceiling.measure(precision, batch, runtime)
                     name = f"forward {label}"
                     runs.setdefault(name, []).append(
                         Row(
@@ -373,6 +392,8 @@ def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:
                 off = runs[name.replace(" on", " off")]
                 for on_rep, off_rep in zip(reps, off, strict=True):
                     on_rep.ratio = on_rep.images_per_s / off_rep.images_per_s
+                for rep in reps:
+                    rep.runtime = runtime
                 rows.append(median_row(reps))
     return rows
 

@@ -32,6 +32,7 @@ class Row:
     ceiling_images_per_s: float | None = None
     ceiling_p50_ms: float | None = None
     ratios: list[float] = field(default_factory=list)
+    runtime: str = "torch"  # what ran the forward pass: torch or onnx (ONNX Runtime)
 
 
 def median_row(rows: list[Row], ceilings: list[Row] | None = None) -> Row:
@@ -42,6 +43,7 @@ def median_row(rows: list[Row], ceilings: list[Row] | None = None) -> Row:
         float(np.median([r.images_per_s for r in rows])), float(np.median([r.p50_ms for r in rows])),
         float(np.median([r.p99_ms for r in rows])), sum(r.calls for r in rows),
     )  # fmt: skip
+    med.runtime = first.runtime
     med.ratios = [r.ratio for r in rows if r.ratio is not None]
     if med.ratios:
         med.ratio = float(np.median(med.ratios))

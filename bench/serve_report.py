@@ -37,6 +37,7 @@ class Split:
     batch_wait_ms: float  # submitted to the batcher until the pass started
     forward_ms: float  # the server's forward pass
     ceiling_ms: float  # the same forward pass in the benchmark process, measured alongside
+    runtime: str = "torch"  # torch or onnx, in the server and the ceiling alike
 
     @property
     def outside_ms(self) -> float:
@@ -79,7 +80,14 @@ def _per_call_ms(rows: list[Row]) -> float:
 
 
 def split_of(
-    path: str, precision: str, batch: int, server: Sums, rows: list[Row], ceilings: list[Row], model: str
+    path: str,
+    precision: str,
+    batch: int,
+    server: Sums,
+    rows: list[Row],
+    ceilings: list[Row],
+    model: str,
+    runtime: str = "torch",
 ) -> Split:
     """The split of one row's timed calls: `server` holds the /metrics change over exactly those calls."""
     zenoh = path == "zenoh"
@@ -90,7 +98,7 @@ def split_of(
         _mean_ms(server, "dpn_zenoh_queue_seconds", endpoint="embed") if zenoh else 0.0,
         _mean_ms(server, "dpn_batch_wait_seconds", model=model),
         _mean_ms(server, "dpn_forward_seconds", model=model),
-        _per_call_ms(ceilings),
+        _per_call_ms(ceilings), runtime,
     )  # fmt: skip
 
 
@@ -98,12 +106,12 @@ def print_splits(splits: list[Split]) -> None:
     print(
         "\nwhere a call's time goes (means in ms per call; server figures from its /metrics over the same "
         "repeats)\n"
-        f"{'path':<10} {'prec':<5} {'batch':>5} {'client':>7} {'outside':>8} {'server':>7} {'queue':>6} "
+        f"{'path':<16} {'run':<5} {'prec':<5} {'batch':>5} {'client':>7} {'outside':>8} {'server':>7} {'queue':>6} "
         f"{'wait':>6} {'forward':>8} {'other':>6} {'ceiling fwd':>11}"
     )
     for s in splits:
         print(
-            f"{s.path:<10} {s.precision:<5} {s.batch:>5} {s.client_ms:>7.3f} {s.outside_ms:>8.3f} "
+            f"{s.path:<16} {s.runtime:<5} {s.precision:<5} {s.batch:>5} {s.client_ms:>7.3f} {s.outside_ms:>8.3f} "
             f"{s.server_ms:>7.3f} {s.queue_ms:>6.3f} {s.batch_wait_ms:>6.3f} {s.forward_ms:>8.3f} "
             f"{s.server_other_ms:>6.3f} {s.ceiling_ms:>11.3f}"
         )
@@ -126,7 +134,7 @@ def load_avg() -> tuple[float, float, float]:
 
 def print_table(title: str, rows: list[Row], ceiling_label: str = "ceil p50") -> None:
     print(
-        f"\n{title}\n{'path':<16} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
+        f"\n{title}\n{'path':<22} {'run':<5} {'prec':<5} {'batch':>5} {'img/s':>9} {'p50 ms':>8} {'p99 ms':>8} "
         f"{'ratio':>6} {'repeats':<17} {ceiling_label:>8}"
     )
     for r in rows:
@@ -134,6 +142,6 @@ def print_table(title: str, rows: list[Row], ceiling_label: str = "ceil p50") ->
         spread = "/".join(f"{x:.2f}" for x in r.ratios)
         ceil = f"{r.ceiling_p50_ms:.2f}" if r.ceiling_p50_ms is not None else ""
         print(
-            f"{r.path:<16} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} "
+            f"{r.path:<22} {r.runtime:<5} {r.precision:<5} {r.batch:>5} {r.images_per_s:>9.0f} {r.p50_ms:>8.2f} "
             f"{r.p99_ms:>8.2f} {ratio:>6} {spread:<17} {ceil:>8}"
         )

@@ -108,10 +108,17 @@ def certificates(folder: Path) -> TLSPair:
 
 @contextmanager
 def dpn_serve(
-    repo: Path, cfg: ServerSettings, precision: str, max_batch: int, tls: TLSPair | None = None
+    repo: Path,
+    cfg: ServerSettings,
+    precision: str,
+    max_batch: int,
+    tls: TLSPair | None = None,
+    runtime: str = "torch",
+    arenas: int = 1,
 ) -> Iterator[tuple[int, Any]]:
-    """`dpn serve` with HTTP and Zenoh on free ports (Zenoh over mutual TLS with `tls`); yields
-    (http port, client Zenoh session)."""
+    """`dpn serve` with HTTP and Zenoh on free ports (Zenoh over mutual TLS with `tls`), its pass run
+    by `runtime` (checked in /v1/models: a row must not be labelled with a runtime it did not use),
+    at most `arenas` malloc arenas (0: glibc's default); yields (http port, client Zenoh session)."""
     import zenoh
 
     from metric.zenoh_config import zenoh_config
@@ -131,8 +138,14 @@ def dpn_serve(
         "--torch-threads", str(cfg.threads), "--poll-interval-s", "0",
         "--inline-forward" if cfg.inline else "--no-inline-forward",
         "--keep-freed-memory" if cfg.keep_freed_memory else "--no-keep-freed-memory",
+        "--runtime", runtime, "--onnx-cache", str(repo.parent / "onnx"), "--malloc-arenas", str(arenas),
     ]  # fmt: skip
     with subprocess_server(args, f"http://127.0.0.1:{port}/readyz", {}):
+        (served,) = httpx.get(f"http://127.0.0.1:{port}/v1/models/bench", timeout=10).json()["versions"]
+        if served["runtime"] != runtime:
+            raise RuntimeError(
+                f"asked for runtime {runtime}, served by {served['runtime']}: {served['runtime_reason']}"
+            )
         connect = [f"{scheme}/127.0.0.1:{zport}"]
         session = zenoh.open(zenoh_config("peer", connect=connect, tls=None if tls is None else tls[1]))
         try:

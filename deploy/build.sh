@@ -88,7 +88,7 @@ if [ "$want" != "$have" ]; then
   exit 1
 fi
 # Filled again only when what it must hold changes (resolving alone takes minutes).
-wanted=$("$python" -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); print('\n'.join(['torch==$torch_version'] + d['project']['dependencies'] + d['build-system']['requires']))")
+wanted=$("$python" -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); print('\n'.join(['torch==$torch_version'] + d['project']['dependencies'] + d['project']['optional-dependencies']['onnx'] + d['build-system']['requires']))")
 if [ "$wanted" = "$(cat deploy/wheelhouse/requirements.txt 2>/dev/null)" ]; then
   say "wheelhouse up to date ($(ls deploy/wheelhouse/*.whl | wc -l) wheels for deploy/wheelhouse/requirements.txt)"
 else

@@ -8,7 +8,8 @@ Stages, each visible with its progress and ETA, each skipped when its output is 
 2. train one model per method (`dpn train --config <out>/train/<method>/job.json`, a TrainConfig) into
    <out>/models, or reuse the latest version when its training config and dataset fingerprint match
    (an interrupted training resumes; dpn/experiment_train.py);
-3. serve every model on loopback (`dpn serve`, free ports) and register each task's goal image;
+3. serve every model on loopback (`dpn serve`, free ports; also through `--zenoh-router`, for runs on
+   other machines) and register each task's goal image;
 4. run SAC per method x task x seed with rewards from the service over Zenoh or HTTP, plus the
    `oracle` row on the env's own reward, in parallel processes (the learned metrics' SAC reward is
    each model's served one, or the one `--reward-transform` asks the service for); each run is a
@@ -16,22 +17,28 @@ Stages, each visible with its progress and ETA, each skipped when its output is 
    interrupted experiment resumes where it stopped;
 5. measure every metric along each final policy's rollout (through the service), and write
    results.md, results.json, distance_vs_steps.png and metric_along_trajectory.png.
+
+Training and SAC runs are jobs of a pool: subprocesses on this machine, or with `--backend ray`
+the same commands as Ray tasks on a cluster sharing `--out` (dpn/experiment_ray.py; docs/deploy.md,
+"Experiments on a Ray cluster"), so skipping, resuming and the report do not depend on where they ran.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import os
 import shutil
 import signal
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from clients.sac_options import SacOptions
 from dpn.experiment_defaults import parse_experiment
@@ -39,6 +46,7 @@ from dpn.experiment_plan import (
     DONE,
     ORACLE,
     PROGRESS,
+    SPEC,
     ExperimentConfig,
     Job,
     JobPool,
@@ -70,6 +78,9 @@ from dpn.experiment_train import (
 )
 from dpn.sac_run_spec import SacRunSpec
 
+if TYPE_CHECKING:
+    from trainer.config import TrainConfig
+
 
 class Experiment:
     def __init__(self, cfg: ExperimentConfig) -> None:
@@ -78,6 +89,8 @@ class Experiment:
         self.repo = self.out / "models"
         self.timings: dict[str, dict[str, Any]] = {}
         self.started_at = datetime.now(UTC).isoformat(timespec="seconds")
+        self.resources = ExitStack()  # what the run holds until it ends: the Ray connection
+        self.ray_joined = False
 
     def say(self, text: str) -> None:
         print(text, flush=True)
@@ -98,7 +111,17 @@ class Experiment:
         write_json(history_path, history)
 
     def pool(self, stage: str) -> JobPool:
-        return JobPool(stage, self.plan.jobs, self.cfg.progress_every_s, self.say)
+        """The local pool, or with --backend ray the cluster's (joined on first use: a resumed
+        experiment with nothing left to run never starts Ray). `dpn collect` is one job that
+        spreads over this machine's cores itself: it stays local."""
+        if self.cfg.backend != "ray" or stage == "collect":
+            return JobPool(stage, self.plan.jobs, self.cfg.progress_every_s, self.say)
+        from dpn import experiment_ray  # the only import of ray, and only for this backend
+
+        if not self.ray_joined:
+            self.resources.enter_context(experiment_ray.connected(self.cfg, self.say))
+            self.ray_joined = True
+        return experiment_ray.pool(stage, self.cfg, self.say)
 
     # ------------------------------------------------------------------ 1. dataset
 
@@ -171,7 +194,9 @@ class Experiment:
             write_config(run_dir / TRAIN_JOB, job)
             progress = lambda d=run_dir: last_csv_value(d / "train.csv", "step")  # noqa: E731
             command = dpn_command("train", "--config", str(run_dir / TRAIN_JOB))
-            jobs.append(Job(f"train {method}", command, run_dir / "train.log", float(job.steps), progress))
+            retry = functools.partial(resume_if_possible, job, expected, dataset.fingerprint)
+            jobs.append(Job(f"train {method}", command, run_dir / "train.log", float(job.steps), progress,
+                            gpus=self.cfg.train_gpus, before_retry=retry))  # fmt: skip
         finished = self.pool("train").run(jobs) if jobs else []
         self._check(finished)
         trained = {j.name.removeprefix("train "): j.seconds for j in finished}
@@ -185,11 +210,14 @@ class Experiment:
     def service(self, models: dict[str, dict[str, Any]]) -> Iterator[LoopbackService]:
         start = self.stage(3, f"serve {len(models)} models on loopback ({self.cfg.transport})")
         folder = self.out / "service"
-        with serve(self.repo, folder, self.cfg.transport, models) as service:
+        with ExitStack() as running:
+            with router_for_serve(self.cfg.zenoh_router):
+                service = running.enter_context(serve(self.repo, folder, self.cfg.transport, models))
             sizes = sorted({int(m["image_size"]) for m in models.values()})
             for goal_id in register_goals(service, self.cfg.env, self.plan.tasks, sizes):
                 self.say(f"registered goal {goal_id} (PUT /v1/goals)")
             where = f", zenoh {service.zenoh_endpoint}" if service.zenoh_endpoint else ""
+            where += f" and through the router {self.cfg.zenoh_router}" if self.cfg.zenoh_router else ""
             self.say(f"service up at {service.url}{where} (log: {folder / 'serve.log'})")
             self.timed("serve", start)
             yield service
@@ -205,7 +233,8 @@ class Experiment:
         if run.method == ORACLE:
             reward, connect, transport = "env", (), "env"
         elif cfg.transport == "zenoh":
-            endpoint = service.zenoh_endpoint if service else None
+            # Through the router where there is one: the service's own endpoint is on loopback.
+            endpoint = cfg.zenoh_router or (service.zenoh_endpoint if service else None)
             reward, connect, transport = "zenoh", (endpoint,) if endpoint else (), "zenoh"
         else:
             reward, connect, transport = (service.url if service else ""), (), "http"
@@ -239,7 +268,8 @@ class Experiment:
             progress = lambda f=folder: read_progress(f / PROGRESS)  # noqa: E731
             command = [sys.executable, "-m", "dpn.experiment_run", str(folder)]
             # An oracle run makes no service calls: it goes at its own pace, so the ETA groups runs by method.
-            job = Job(run.key, command, folder / "run.log", float(self.cfg.rl_steps), progress, run.method)
+            job = Job(run.key, command, folder / "run.log", float(self.cfg.rl_steps), progress, run.method,
+                      before_retry=functools.partial(start_over, folder))  # fmt: skip
             jobs.append(job)
 
         def final(job: Job) -> str:
@@ -252,6 +282,10 @@ class Experiment:
     # ------------------------------------------------------------------ the whole experiment
 
     def run(self) -> int:
+        with self.resources:
+            return self._run()
+
+    def _run(self) -> int:
         total_start = time.monotonic()
         self.out.mkdir(parents=True, exist_ok=True)
         data = self.collect()
@@ -292,6 +326,40 @@ class Experiment:
                 f"- {j.name} (exit {j.returncode}), {j.log}:\n{tail(j.log, 8)}" for j in failed
             )
             raise StageError(f"{len(failed)} of {len(finished)} jobs failed; rerun to retry them:\n{details}")
+
+
+def start_over(folder: Path) -> None:
+    """Before a SAC run is tried again: only its spec and its log (every attempt's) are kept."""
+    for path in folder.iterdir():
+        if path.name not in (SPEC, "run.log"):
+            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+
+
+def resume_if_possible(job: TrainConfig, expected: dict[str, Any], fingerprint: str) -> None:
+    """Before a training is tried again: resume from the state the failed attempt saved, if any."""
+    from trainer.config import write_config
+
+    if resumable(job, expected, fingerprint):
+        assert job.out is not None
+        write_config(Path(job.out) / TRAIN_JOB, dataclasses.replace(job, resume=True))
+
+
+@contextmanager
+def router_for_serve(router: str | None) -> Iterator[None]:
+    """`dpn serve` started in this block also connects to `router` (its DPN_ZENOH_CONNECT setting,
+    docs/service.md), so runs on other nodes reach it; the variable is this block's only."""
+    if router is None:
+        yield
+        return
+    before = os.environ.get("DPN_ZENOH_CONNECT")
+    os.environ["DPN_ZENOH_CONNECT"] = router
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("DPN_ZENOH_CONNECT", None)
+        else:
+            os.environ["DPN_ZENOH_CONNECT"] = before
 
 
 def _interrupt(signum: int, frame: Any) -> None:

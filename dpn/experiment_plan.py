@@ -1,4 +1,4 @@
-"""What `dpn experiment` runs: its configuration, the SAC runs it plans, and a pool of subprocesses.
+"""What `dpn experiment` runs: its configuration and the SAC runs it plans (the pool: experiment_jobs).
 
 Every stage's work is a subprocess (`dpn collect`, `dpn train`, `dpn serve`, one SAC run each), so
 independent jobs run in parallel on separate cores with one torch thread each, a crash stays in its
@@ -7,21 +7,18 @@ own log, and an interrupted experiment leaves per-run files that the next invoca
 
 from __future__ import annotations
 
-import dataclasses
-import heapq
 import json
-import math
 import os
-import statistics
-import subprocess
 import sys
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 from clients.sac_options import SacOptions
+
+# The pool lived here first: importers of these names from this module keep working.
+from dpn.experiment_jobs import Job, JobPool, JobState, _duration, child_env, stage_eta  # noqa: F401
 
 ORACLE = "oracle"
 DONE = "done.json"
@@ -81,6 +78,21 @@ class ExperimentConfig(SacOptions):
     """Parallel subprocesses (training and SAC runs), one torch thread each (0: the number of cores)."""
     progress_every_s: float = 30.0
     """Seconds between progress lines (runs done, running, ETA)."""
+    backend: Literal["local", "ray"] = "local"
+    """Where training and SAC runs go: subprocesses on this machine, or Ray tasks on a cluster
+    (`pip install '.[ray]'`; docs/deploy.md, "Experiments on a Ray cluster")."""
+    ray_address: str | None = None
+    """With --backend ray: the cluster to join (`auto`: the one `ray start` runs here, or the head
+    node's host:port); default: a private Ray instance on this machine, started and stopped with it."""
+    retries: int = 2
+    """With --backend ray: times a failed task (non-zero exit, or its worker or node lost) is run
+    again before it is reported as failed (the local backend runs each job once: rerun to retry)."""
+    train_gpus: float = 0.0
+    """With --backend ray: GPUs each training task asks for (0: CPU; the trainer's device auto then
+    sees the GPUs Ray assigns it)."""
+    zenoh_router: str | None = None
+    """A Zenoh router endpoint (e.g. tcp/10.0.0.5:7447) the service connects to and the SAC runs reach
+    it through, from any node (with --transport zenoh); default: the service's loopback endpoint."""
     out: Path = Path("runs/experiment")
     """Output folder: data/, models/, train/, service/, runs/, results.md, results.json, plots."""
 
@@ -125,6 +137,7 @@ def make_plan(cfg: ExperimentConfig) -> ExperimentPlan:
         raise UsageError(f"--rl-steps: must be >= 1, got {cfg.rl_steps}")
     if cfg.jobs < 0:
         raise UsageError(f"--jobs: must be >= 0, got {cfg.jobs}")
+    check_backend(cfg)
     try:
         cfg.check()  # dpn rl's (and SB3's) rules for the SAC options
     except ValueError as exc:
@@ -139,6 +152,28 @@ def make_plan(cfg: ExperimentConfig) -> ExperimentPlan:
     return ExperimentPlan(
         methods, tasks, seeds, rows, cfg.episodes or default_episodes, cfg.size or default_size, jobs
     )
+
+
+def check_backend(cfg: ExperimentConfig) -> None:
+    """The backend's options: each named in its own error, before anything runs."""
+    if cfg.retries < 0:
+        raise UsageError(f"--retries: must be >= 0, got {cfg.retries}")
+    if cfg.train_gpus < 0:
+        raise UsageError(f"--train-gpus: must be >= 0, got {cfg.train_gpus}")
+    if cfg.backend != "ray":
+        for flag, value, default in [
+            ("--ray-address", cfg.ray_address, None), ("--train-gpus", cfg.train_gpus, 0.0),
+        ]:  # fmt: skip
+            if value != default:
+                raise UsageError(f"{flag}: only with --backend ray (got --backend {cfg.backend})")
+    if cfg.zenoh_router is not None:
+        if cfg.transport != "zenoh":
+            raise UsageError(f"--zenoh-router: only with --transport zenoh (got {cfg.transport})")
+        proto, _, where = cfg.zenoh_router.partition("/")
+        if not proto or ":" not in where:
+            raise UsageError(
+                f"--zenoh-router: {cfg.zenoh_router!r} is not an endpoint like tcp/10.0.0.5:7447"
+            )
 
 
 class Run(NamedTuple):
@@ -196,171 +231,5 @@ def read_progress(path: Path) -> float:
         return 0.0
 
 
-def child_env() -> dict[str, str]:
-    """Environment of every subprocess: one BLAS/OpenMP thread, since each owns at most one core."""
-    env = dict(os.environ)
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    return env
-
-
 def dpn_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "dpn", *args]
-
-
-@dataclass
-class Job:
-    """One subprocess of a stage; `progress` says how many of its `total` units (steps) are done.
-
-    `progress` is None for a job that reports none (`dpn collect`): the status line then shows its name
-    alone rather than a 0/total that never moves. `kind` groups jobs that go at one pace (a SAC run's
-    method), so a waiting job's duration is guessed from its own kind's, not from a quicker kind's.
-    """
-
-    name: str
-    command: list[str]
-    log: Path
-    total: float
-    progress: Callable[[], float] | None
-    kind: str = ""
-    started: float = 0.0
-    seconds: float = 0.0
-    returncode: int | None = None
-    process: subprocess.Popen[bytes] | None = dataclasses.field(default=None, repr=False)
-
-    def __post_init__(self) -> None:
-        self.kind = self.kind or self.name
-
-    def done_units(self) -> float | None:
-        return None if self.progress is None else min(max(self.progress(), 0.0), self.total)
-
-
-class JobState(NamedTuple):
-    """A job as the ETA sees it: plain numbers, so the estimate is tested without processes or sleeps."""
-
-    kind: str
-    total: float
-    progress: float  # units done
-    elapsed: float | None  # seconds since it started (its whole run once finished); None: still waiting
-    finished: bool = False
-
-
-def stage_eta(jobs: Sequence[JobState], width: int) -> float:
-    """Seconds until the stage's last job ends, or inf while nothing has been measured to go on.
-
-    Jobs of one stage go at very different paces (the pixel baseline "trains" at once beside dpn; an
-    oracle SAC run makes no service calls), so one stage-wide rate lets the quick jobs promise the slow
-    ones' time away. A running job is extrapolated at its own pace, a waiting one at the median pace of
-    its kind (else of every measured job), and the work left is list-scheduled on `width` slots the way
-    JobPool starts it: running jobs first, then the waiting ones in order, each on the first free slot.
-    """
-    paces: dict[str, list[float]] = {}
-    for job in jobs:
-        if job.elapsed is not None and job.progress > 0:
-            paces.setdefault(job.kind, []).append(job.elapsed / job.progress)
-    measured = [p for kind in paces.values() for p in kind]
-    fallback = statistics.median(measured) if measured else math.inf
-
-    def seconds(units: float, pace: float) -> float:
-        return 0.0 if units <= 0 else units * pace  # 0 * inf is nan: nothing left costs 0 at any pace
-
-    slots: list[float] = []
-    waiting: list[float] = []
-    for job in jobs:
-        if job.finished:
-            continue
-        pace = statistics.median(paces[job.kind]) if job.kind in paces else fallback
-        if job.elapsed is None:
-            waiting.append(seconds(job.total, pace))
-        else:
-            own = job.elapsed / job.progress if job.progress > 0 else pace
-            slots.append(seconds(job.total - job.progress, own))
-    slots += [0.0] * (max(1, width) - len(slots))
-    heapq.heapify(slots)
-    for duration in waiting:
-        heapq.heappush(slots, heapq.heappop(slots) + duration)
-    return max(slots)
-
-
-def _duration(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = round(seconds)  # to the nearest: 125.99999 s of float pace reads 2m06s, not 2m05s
-    return (
-        f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
-        if seconds >= 3600
-        else f"{seconds // 60}m{seconds % 60:02d}s"
-    )
-
-
-class JobPool:
-    """Runs jobs `width` at a time and prints which started, which ended and the stage's ETA."""
-
-    def __init__(self, stage: str, width: int, progress_every_s: float, say: Callable[[str], None] = print):
-        self.stage, self.width, self.every, self.say = stage, max(1, width), progress_every_s, say
-
-    def run(self, jobs: Sequence[Job], on_done: Callable[[Job], str] | None = None) -> list[Job]:
-        """Run every job; returns them with return codes. On Ctrl-C the running ones are terminated."""
-        waiting, running, finished = list(jobs), [], []  # type: ignore[var-annotated]
-        started = time.monotonic()
-        last_report = started
-        try:
-            while waiting or running:
-                while waiting and len(running) < self.width:
-                    job = waiting.pop(0)
-                    job.log.parent.mkdir(parents=True, exist_ok=True)
-                    with open(job.log, "ab") as log:
-                        job.process = subprocess.Popen(
-                            job.command, stdout=log, stderr=subprocess.STDOUT, env=child_env()
-                        )
-                    job.started = time.monotonic()
-                    running.append(job)
-                    self.say(f"[{self.stage}] start {job.name} (log: {job.log})")
-                time.sleep(0.2)
-                for job in [j for j in running if j.process is not None and j.process.poll() is not None]:
-                    assert job.process is not None
-                    job.returncode, job.seconds = job.process.returncode, time.monotonic() - job.started
-                    running.remove(job)
-                    finished.append(job)
-                    note = on_done(job) if (on_done and job.returncode == 0) else ""
-                    status = (
-                        "done" if job.returncode == 0 else f"FAILED (exit {job.returncode}; see {job.log})"
-                    )
-                    self.say(
-                        f"[{self.stage}] {status} {job.name} in {_duration(job.seconds)} {note}".rstrip()
-                        + f" ({len(finished)}/{len(jobs)})"
-                    )
-                now = time.monotonic()
-                if running and now - last_report >= self.every:
-                    last_report = now
-                    self.say(self._status(finished, running, waiting, now, now - started))
-        except BaseException:
-            for job in running:
-                if job.process is not None and job.process.poll() is None:
-                    job.process.terminate()
-            for job in running:
-                if job.process is not None:
-                    try:
-                        job.process.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        job.process.kill()
-            raise
-        return finished
-
-    def _status(
-        self, finished: list[Job], running: list[Job], waiting: list[Job], now: float, elapsed: float
-    ) -> str:
-        states, parts = [], []
-        for job in finished:
-            # A job that ended well did all its units, whatever its last progress report said.
-            did = job.total if job.returncode == 0 else (job.done_units() or 0.0)
-            states.append(JobState(job.kind, job.total, did, job.seconds, finished=True))
-        for job in running:
-            units = job.done_units()  # read once: the line and the estimate see the same number
-            states.append(JobState(job.kind, job.total, units or 0.0, now - job.started))
-            parts.append(job.name if units is None else f"{job.name} {units:.0f}/{job.total:.0f}")
-        states += [JobState(job.kind, job.total, 0.0, None) for job in waiting]
-        eta = stage_eta(states, self.width)
-        return (
-            f"[{self.stage}] {len(finished)} done, {len(running)} running ({', '.join(parts)}), "
-            f"{len(waiting)} waiting; elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
-        )

@@ -91,8 +91,13 @@ def serve(
                 raise StageError(f"dpn serve was not ready after {READY_TIMEOUT_S:.0f} s:\n{tail(log_path)}")
             time.sleep(0.3)
         with RewardClient(url, timeout_s=30) as client:
+            # Ready means one model answers; the others may still be loading (an ONNX export takes
+            # seconds each), so wait for each to be active, and fail at once on a wrong version.
             for method, model in models.items():
-                active = client.model_info(method).active
+                while (active := client.model_info(method).active) is None:
+                    if process.poll() is not None or time.monotonic() > deadline:
+                        raise StageError(f"dpn serve did not load {method}:\n{tail(log_path)}")
+                    time.sleep(0.3)
                 if active != model["version"]:
                     raise StageError(f"the service serves {method} version {active}, not {model['version']}")
         yield LoopbackService(url, endpoint)

@@ -156,7 +156,9 @@ class ConvSoftArgmaxEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         points = self.softargmax(self.feature_maps(images))
         if self.point_weights is not None:
-            points = (points.view(len(points), -1, 2) * self.point_weights[:, None]).flatten(1)
+            # unflatten, not view(len(points), ...): a Python int from the shape would fix the batch size
+            # of an ONNX export (metric/onnx_export.py); the values are the same.
+            points = (points.unflatten(-1, (-1, 2)) * self.point_weights[:, None]).flatten(1)
         return self.head(points)
 
 

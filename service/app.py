@@ -25,6 +25,7 @@ from service.batcher import Batcher
 from service.errors import ServiceError
 from service.goals import GoalStore
 from service.inference import Inference
+from service.memory import limit_malloc_arenas
 from service.middleware import BodyLimit, RequestMetrics
 from service.registry import Registry
 from service.settings import Settings
@@ -82,6 +83,8 @@ def create_app(settings: Settings) -> FastAPI:
             torch.set_num_threads(settings.torch_threads)
         if settings.keep_freed_memory:
             keep_freed_memory()
+        if settings.malloc_arenas:
+            limit_malloc_arenas(settings.malloc_arenas)  # before the batcher and Zenoh threads start
         batcher.start()
         service.registry.start()
         zenoh_server = None

@@ -1,8 +1,9 @@
 """Which model versions are loaded and which one answers, per model name.
 
 A version is loaded with `metric.checkpoint.load_version` (manifest, sha256, architecture, weights),
-then warmed up (a forward pass whose output must be finite and of the manifest's latent size) and
-given the embeddings of every goal; only then does it become active, by one reference assignment.
+then warmed up (a forward pass whose output must be finite and of the manifest's latent size),
+given its runtime (torch or ONNX Runtime: service/runtime.py, never a reason to refuse it) and the
+embeddings of every goal; only then does it become active, by one reference assignment.
 A request takes its `ServedVersion` once, at the start, and keeps it to the end: a swap never
 changes the version under a request, and an evicted version lives on until its last request ends.
 
@@ -22,6 +23,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import torch
+
 from metric.checkpoint import (
     CheckpointError,
     files_signature,
@@ -31,10 +34,12 @@ from metric.checkpoint import (
     read_manifest,
     version_path,
 )
+from metric.onnx_export import default_cache
 from service.echo import echo
 from service.errors import ServiceError
 from service.goals import GoalStore
 from service.model_state import ModelState
+from service.runtime import RuntimeSettings
 from service.served import ServedVersion, bf16_probe_images, pick_device
 from service.settings import Settings
 from service.telemetry import Metrics
@@ -217,6 +222,7 @@ class Registry:
                     "precision": served.precision if served else None,
                     "bf16_error": served.bf16_error if served else None,
                     "bf16_speedup": served.bf16_speedup if served else None,
+                    **(served.runtime_fields() if served else {"runtime": None}),
                     "manifest": manifest,
                 }
             )
@@ -336,17 +342,28 @@ class Registry:
         return served
 
     def _verify(self, served: ServedVersion) -> int:
-        """Warm up, choose the precision and embed the goals; returns how many goals it embedded.
+        """Warm up, choose the precision and the runtime, and embed the goals; returns how many
+        goals it embedded.
 
         Each step (and each chunk of goals) is its own turn on the model thread, so that request
-        passes go on in between instead of waiting for a whole load."""
+        passes go on in between instead of waiting for a whole load. The ONNX export runs in this
+        thread (seconds, no served pass), its checks on the model thread (service/runtime.py)."""
         run, max_batch = self.on_model_thread, self.settings.max_batch
         run(lambda: served.warm_up(max_batch))
+        goals = [g.image for g in self.goals.all()[:16]]
         if self.settings.precision == "bf16":
-            goals = [g.image for g in self.goals.all()[:16]]
             tolerance, speedup = self.settings.bf16_tolerance, self.settings.bf16_min_speedup
             run(lambda: served.try_bf16(goals, tolerance, speedup))
+        served.choose_runtime(goals, self.runtime_settings(), run)
         return served.embed_goals(self.goals.all(), max_batch, run)
+
+    def runtime_settings(self) -> RuntimeSettings:
+        s = self.settings
+        # torch's thread count as the model thread sees it (torch_threads, else torch's default).
+        threads = s.torch_threads or torch.get_num_threads()
+        return RuntimeSettings(
+            s.runtime, s.onnx_tolerance, s.onnx_min_speedup, s.onnx_cache or default_cache(), threads
+        )
 
     def _refuse(self, state: ModelState, version: int, reason: str, files: tuple[Any, ...] = ()) -> None:
         state.refused[version] = reason

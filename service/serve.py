@@ -9,6 +9,7 @@ import uvicorn
 from pydantic import ValidationError
 
 from service.app import create_app
+from service.runtime import onnxruntime_available
 from service.settings import Settings
 
 
@@ -21,6 +22,13 @@ def main(argv: list[str]) -> int:
         where = ".".join(str(p) for p in first["loc"])
         print(
             f"dpn serve: setting {where!r} (--{where.replace('_', '-')} or DPN_{where.upper()}): {first['msg']}"
+        )
+        return 2
+    if settings.runtime == "onnx" and not onnxruntime_available():
+        # Asked for by name, so not quietly served by torch (auto does that, and says so per version).
+        print(
+            "dpn serve: --runtime onnx (DPN_RUNTIME) needs onnxruntime, which is not installed: "
+            "pip install 'dpn-reward[onnx]', or use --runtime auto or torch"
         )
         return 2
     logging.basicConfig(

@@ -14,6 +14,7 @@ from torch import nn
 
 from metric.checkpoint import CheckpointError, Manifest
 from service.goals import Goal
+from service.runtime import OnnxRunner, RuntimeChoice, RuntimeSettings, choose_runtime
 
 log = logging.getLogger("dpn.service")
 
@@ -41,12 +42,21 @@ class ServedVersion:
         self._goal_cache: dict[str, tuple[int, np.ndarray]] = {}
         self.bf16_error: float | None = None  # max |bf16 - fp32| on the probe images, if measured
         self.bf16_speedup: float | None = None  # fp32 time / bf16 time of the probe batch, if measured
+        self.runtime = "torch"  # or "onnx" (ONNX Runtime); the registry decides at load (service/runtime.py)
+        self.runtime_choice: RuntimeChoice | None = None
+        self._onnx: OnnxRunner | None = None
         # time.monotonic() of the last request that pinned this version (0: never). A version pinned
         # recently is not unloaded to make room for another pinned one (registry._room_for_pin).
         self.last_pinned = 0.0
 
     def forward(self, images: np.ndarray, precision: str | None = None) -> np.ndarray:
         """uint8 [N, S, S, 3] -> float32 embeddings [N, D]; called from the batcher's worker thread."""
+        if self._onnx is not None and precision is None:
+            return self._onnx(images)
+        return self.torch_forward(images, precision)
+
+    def torch_forward(self, images: np.ndarray, precision: str | None = None) -> np.ndarray:
+        """`forward` in torch, whatever the runtime (the reference the ONNX model is checked against)."""
         if not images.flags.writeable:
             images = images.copy()  # torch refuses to wrap read-only memory (np.frombuffer of a body)
         bf16 = (precision or self.precision) == "bf16"
@@ -70,12 +80,7 @@ class ServedVersion:
     def try_bf16(self, goal_images: list[np.ndarray], tolerance: float, min_speedup: float = 0.0) -> None:
         """Serve in bf16 only if the embeddings of probe images (and goals) stay within `tolerance`
         and bf16 runs the probe batch at least `min_speedup` times as fast as fp32 (0: no timing)."""
-        size = self.image_size
-        probes = [np.zeros((1, size, size, 3), np.uint8), bf16_probe_images(size)]
-        fitting = [g for g in goal_images if g.shape[:2] == (size, size)]
-        if fitting:
-            probes.append(np.stack(fitting))
-        batch = np.concatenate(probes)
+        batch = self.probe_images(goal_images)
         error = float(np.abs(self.forward(batch, "bf16") - self.forward(batch, "fp32")).max())
         self.bf16_error = error
         if not (np.isfinite(error) and error <= tolerance):
@@ -104,6 +109,68 @@ class ServedVersion:
                 return
         self.precision = "bf16"
         log.info("%s version %d: bf16 (max |bf16 - fp32| %.4f)", self.name, self.version, error)
+
+    def probe_images(self, goal_images: list[np.ndarray]) -> np.ndarray:
+        """A black frame, structured scenes and the goals of this version's size: what checks run on."""
+        size = self.image_size
+        probes = [np.zeros((1, size, size, 3), np.uint8), bf16_probe_images(size)]
+        fitting = [g for g in goal_images if g.shape[:2] == (size, size)]
+        if fitting:
+            probes.append(np.stack(fitting))
+        return np.concatenate(probes)
+
+    def choose_runtime(
+        self,
+        goal_images: list[np.ndarray],
+        settings: RuntimeSettings,
+        run: Callable[[Callable[[], Any]], Any] = lambda fn: fn(),
+    ) -> RuntimeChoice:
+        """Serve ONNX Runtime where service/runtime.py's checks admit it, else torch; `run` hands
+        the check and timing passes to the model thread."""
+        if self.device.type != "cpu":
+            choice = RuntimeChoice(
+                "torch", f"ONNX Runtime serves CPU versions only (device {self.device.type})"
+            )
+        elif self.precision == "bf16":
+            choice = RuntimeChoice("torch", "bf16 autocast serves this version, and it runs in torch only")
+        else:
+            probes = self.probe_images(goal_images)
+            sha = self.manifest.weights_sha256
+            try:
+                choice, self._onnx = choose_runtime(
+                    self.encoder, sha, self.image_size, self.torch_forward, probes, settings, run
+                )
+            except Exception as exc:  # a runtime is a choice, never a reason to refuse the version
+                log.exception("%s version %d: the ONNX check failed", self.name, self.version)
+                choice, self._onnx = (
+                    RuntimeChoice("torch", f"the ONNX check failed: {type(exc).__name__}: {exc}"),
+                    None,
+                )
+        self.runtime, self.runtime_choice = choice.runtime, choice
+        log.log(
+            logging.INFO if choice.runtime == "onnx" or settings.runtime != "onnx" else logging.WARNING,
+            "%s version %d runs on %s: %s",
+            self.name,
+            self.version,
+            choice.runtime,
+            choice.reason,
+        )
+        return choice
+
+    def runtime_fields(self) -> dict[str, Any]:
+        """/v1/models' runtime fields of this version (docs/service.md, "Runtime")."""
+        choice = self.runtime_choice
+        if choice is None:
+            return {"runtime": self.runtime}
+        probe_ms = None if choice.torch_ms is None else {"torch": choice.torch_ms, "onnx": choice.onnx_ms}
+        return {
+            "runtime": choice.runtime,
+            "runtime_reason": choice.reason,
+            "onnx_error": choice.onnx_error,
+            "onnx_speedup": choice.onnx_speedup,
+            "probe_ms": probe_ms,
+            "onnx_source": choice.onnx_source,
+        }
 
     def _bf16_speedup(self, batch: np.ndarray, rounds: int = 3, clearly_slower: float = 0.5) -> float:
         """fp32 over bf16 time of one pass on `batch`: the best of up to `rounds` alternating passes

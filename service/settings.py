@@ -54,6 +54,14 @@ class Settings(BaseSettings):
     """Largest |bf16 - fp32| of any embedding coordinate (in [-1, 1]) on the probe images for a version to run in bf16 (trained encoders measure 0.02-0.06; docs/benchmarks.md)."""
     bf16_min_speedup: float = Field(default=1.1, ge=0)
     """Least fp32/bf16 speed ratio, timed on the probe images at load, for a version to run in bf16 (0: accuracy only); CPUs without native bf16 run it 5-9x slower."""
+    runtime: Literal["torch", "onnx", "auto"] = "auto"
+    """What runs the forward pass: torch; onnx (ONNX Runtime for every version whose ONNX export agrees with torch within onnx_tolerance on the probe images); auto (ONNX Runtime only where it is also faster by onnx_min_speedup). A version that fails either check is served by torch, with the reason in /v1/models."""
+    onnx_tolerance: float = Field(default=1e-4, gt=0)
+    """Largest |onnx - torch| of any embedding coordinate (in [-1, 1]) on the probe images for a version to run on ONNX Runtime (our encoders measure 3e-6 to 2e-5; docs/benchmarks.md)."""
+    onnx_min_speedup: float = Field(default=1.05, ge=0)
+    """Least torch/ONNX speed ratio, timed at load on the probe batch and on one image (the smaller counts), for --runtime auto to choose ONNX Runtime."""
+    onnx_cache: Path | None = None
+    """Folder of the exported ONNX files, named by the weights' sha256, opset and torch version (default: $XDG_CACHE_HOME/dpn/onnx or ~/.cache/dpn/onnx); a cached file is checked against torch at every load."""
     keep_versions: int = Field(default=2, ge=1)
     """Versions kept loaded per model (the active one included), for instant rollback and pinned requests."""
     pin_idle_s: float = Field(default=30.0, ge=0)
@@ -95,6 +103,8 @@ class Settings(BaseSettings):
     """torch intra-op threads (0: torch's default)."""
     keep_freed_memory: bool = True
     """glibc: reuse freed activation memory instead of returning it to the kernel (metric/malloc.py)."""
+    malloc_arenas: int = Field(default=1, ge=0)
+    """glibc: most malloc arenas (0: glibc's default, 8 per core); one lets a pass on any thread reuse the memory the last pass freed (service/memory.py)."""
     ui: bool = True
     """Serve the browser console at /ui (--no-ui: off, /ui is a 404); it uses only the /v1 API."""
     inspect_data: Path | None = None

@@ -134,12 +134,11 @@ def test_the_clis_keep_their_flags_and_sac_defaults(monkeypatch: pytest.MonkeyPa
     experiment += (
         " --progress-every-s --reward-transform --rl-steps --seeds --size --tasks --train-seed --train-steps"
     )
+    experiment += " --backend --ray-address --retries --train-gpus --zenoh-router"  # the Ray backend's
     demo = (
         "--episodes --jobs --methods --out --reward-transform --rl-steps --seeds --size --tasks --train-steps"
     )
-    bench_flags = (
-        "--env --image-size --n-envs --out --repeats --seed --steps --task --threads --learning-starts"
-    )
+    bench_flags = "--env --image-size --n-envs --out --repeats --runtime --seed --steps --task --threads --learning-starts"
     assert cli_flags(Config) == set(rl.split()) | SAC_FLAGS
     assert cli_flags(ExperimentConfig) == {*experiment.split(), "--transport"} | SAC_FLAGS
     assert cli_flags(ExperimentConfig, default=defaults_for("pusher")) == cli_flags(ExperimentConfig)

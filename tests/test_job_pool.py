@@ -7,6 +7,7 @@ checked on real `Job` objects whose progress is a plain function.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -125,3 +126,30 @@ def test_status_line_clamps_progress_past_the_total() -> None:
 def test_kind_defaults_to_the_name() -> None:
     assert job("train dpn", 10, 0).kind == "train dpn"
     assert job("dpn/task0/seed0", 10, 0, kind="dpn").kind == "dpn"
+
+
+def exiting(name: str, code: int, folder: Path) -> Job:
+    return Job(name, [sys.executable, "-c", f"raise SystemExit({code})"], folder / f"{name}.log", 1.0, None)
+
+
+def test_the_local_pool_runs_a_failing_job_once_and_the_others_still(tmp_path: Path) -> None:
+    said: list[str] = []
+    finished = JobPool("t", 2, 30.0, said.append).run(
+        [exiting("bad", 3, tmp_path), exiting("ok", 0, tmp_path)]
+    )
+    assert {j.name: (j.returncode, j.attempts) for j in finished} == {"bad": (3, 1), "ok": (0, 1)}
+    assert not any("retrying" in line for line in said)
+
+
+def test_retries_run_a_failing_job_again_up_to_the_bound_calling_before_retry(tmp_path: Path) -> None:
+    said: list[str] = []
+    bad = exiting("bad", 3, tmp_path)
+    calls: list[int] = []
+    bad.before_retry = lambda: calls.append(bad.attempts)
+    finished = JobPool("t", 1, 30.0, said.append, retries=2).run([bad])
+    assert [(j.returncode, j.attempts) for j in finished] == [(3, 3)]
+    assert calls == [1, 2]  # before the 2nd and 3rd attempts, not after the last
+    assert [line.split(" (log")[0] for line in said if "start" in line] == [
+        "[t] start bad", "[t] start bad (attempt 2 of 3)", "[t] start bad (attempt 3 of 3)",
+    ]  # fmt: skip
+    assert said[-1].startswith("[t] FAILED (exit 3; see") and said[-1].endswith("(1/1)")

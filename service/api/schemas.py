@@ -122,6 +122,23 @@ class VersionInfo(BaseModel):
     bf16_speedup: float | None = Field(
         default=None, description="fp32 time / bf16 time on the probe images, if timed"
     )
+    runtime: str | None = Field(default=None, description="torch or onnx (ONNX Runtime), when loaded")
+    runtime_reason: str | None = Field(
+        default=None, description="why that runtime: the check or timing that decided it (docs/service.md)"
+    )
+    onnx_error: float | None = Field(
+        default=None, description="max |onnx - torch| on the probe images, if compared"
+    )
+    onnx_speedup: float | None = Field(
+        default=None,
+        description="torch time / ONNX Runtime time (the smaller of probe batch and one image), if timed",
+    )
+    probe_ms: dict[str, float] | None = Field(
+        default=None, description="the probe batch's time per runtime (ms, best of the rounds), if timed"
+    )
+    onnx_source: str | None = Field(
+        default=None, description="where the ONNX model came from: cache or exported"
+    )
     manifest: dict[str, Any] | None = Field(
         description="its manifest.json: verified when loaded, else as read from the repository (null if refused)"
     )

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from metric.wire import (
     NPY_MEDIA_TYPE,
@@ -38,17 +39,27 @@ CLIENTS = 8
 SWAPS = 20
 
 
-def test_swaps_under_load_fail_no_request_and_label_every_reply(tmp_path: Path) -> None:
+# Either runtime (docs/service.md, "Runtime"): a swap also swaps the ONNX Runtime session, and a
+# reload from disk checks its cached export again.
+@pytest.mark.parametrize("runtime", ["torch", "onnx"])
+def test_swaps_under_load_fail_no_request_and_label_every_reply(tmp_path: Path, runtime: str) -> None:
     repo = make_repo(tmp_path, versions=3)
     zport = free_port()
     settings = settings_for(
-        repo, keep_versions=2, max_delay_ms=1.0, zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"]
+        repo,
+        keep_versions=2,
+        max_delay_ms=1.0,
+        zenoh=True,
+        zenoh_listen=[f"tcp/127.0.0.1:{zport}"],
+        runtime=runtime,
     )
     obs, goal = images(2, seed=30), images(1, seed=31)[0]
     want = {v: direct_rewards(repo, v, obs, goal)[0] for v in (1, 2, 3)}
 
     with running(settings) as server:
         with server.client() as admin:
+            (loaded,) = [v for v in admin.get("/v1/models/reacher").json()["versions"] if v["loaded"]]
+            assert loaded["runtime"] == runtime, loaded["runtime_reason"]
             assert admin.put("/v1/goals/target", json={"image": encode_png(goal)}).status_code == 200
         activations: list[tuple[float, float, int]] = [(-1.0, -1.0, 3)]
         replies: list[tuple[float, float, int, np.ndarray]] = []

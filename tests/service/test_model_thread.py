@@ -21,11 +21,14 @@ from tests.utils.service import MODEL, add_version, images, make_repo, pngs, wai
 
 @pytest.fixture()
 def forward_threads() -> Iterator[list[str]]:
-    """The name of the thread each encoder forward ran on (a global module hook: nothing replaced)."""
+    """The name of the thread each encoder forward ran on (a global module hook: nothing replaced).
+
+    The ONNX export's trace (service/runtime.py, in the loading thread) is not counted: it runs the
+    forward on fake tensors, which compute nothing and start no OpenMP team."""
     names: list[str] = []
 
     def record(module: torch.nn.Module, args: object) -> None:
-        if type(module).__name__ == "ConvSoftArgmaxEncoder":
+        if type(module).__name__ == "ConvSoftArgmaxEncoder" and not torch.compiler.is_exporting():
             names.append(threading.current_thread().name)
 
     handle = torch.nn.modules.module.register_module_forward_pre_hook(record)

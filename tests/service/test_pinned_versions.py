@@ -33,11 +33,14 @@ def truncate_weights(repo: object, version: int) -> None:
     weights.write_bytes(weights.read_bytes()[:100])
 
 
-@pytest.fixture(scope="module")
-def pin_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    repo = make_repo(tmp_path_factory.mktemp("pins"), versions=3)
+# Either runtime (docs/service.md, "Runtime"): a pinned load chooses its runtime like any load.
+@pytest.fixture(scope="module", params=["torch", "onnx"])
+def pin_server(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Iterator[Server]:
+    root = tmp_path_factory.mktemp("pins")
+    repo = make_repo(root, versions=3)
     truncate_weights(repo, add_version(repo, seed=3))  # version 4: refused at the first scan
-    with running(settings_for(repo, keep_versions=2, pin_idle_s=PIN_IDLE_S)) as handle:
+    settings = settings_for(repo, keep_versions=2, pin_idle_s=PIN_IDLE_S, runtime=request.param)
+    with running(settings) as handle:
         yield handle
 
 
@@ -76,6 +79,9 @@ def test_a_pinned_present_version_is_loaded_and_a_flood_of_pins_is_bounded(pin_s
         r = client.post("/v1/reward", json={"images": pngs(obs), "goal_id": "pinned", "version": 1})
         np.testing.assert_allclose(r.json()["rewards"], want, rtol=1e-4)
         assert loaded(client) == [1, 3] and client.get("/readyz").json()["active"] == {MODEL: 3}
+        versions = client.get(f"/v1/models/{MODEL}").json()["versions"]
+        runtime = pin_server.settings.runtime
+        assert {v["version"]: v["runtime"] for v in versions if v["loaded"]} == {1: runtime, 3: runtime}
 
     # 1 was pinned just now, so pins to other versions find no slot: quick 503s, no loads, while the
     # run pinned to 1 goes on.
