@@ -173,9 +173,15 @@ def test_ctrl_c_cancels_the_running_tasks_and_their_runs(cluster: str, tmp_path:
         pids.append(read_pid(pid_file(job.log)))
         _thread.interrupt_main()
 
-    threading.Thread(target=interrupt).start()
-    with pytest.raises(KeyboardInterrupt):
-        pool(0, []).run([job])
+    # interrupt_main() calls whatever SIGINT handler is installed: an earlier test of the suite (or
+    # ray.init) may have left its own, so this one sets Python's default, which raises here.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt).start()
+        with pytest.raises(KeyboardInterrupt):
+            pool(0, []).run([job])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     deadline = time.monotonic() + 30
     while alive(pids[0]):
         assert time.monotonic() < deadline, "the run outlived its cancelled task"
