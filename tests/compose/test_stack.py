@@ -103,7 +103,9 @@ def test_serve_answers_from_the_container_and_keeps_goals_over_a_restart(stack: 
     wait_until(lambda: ready(url), "serve to be ready after the restart", timeout=180)
     after = reward(url, goal_id="kept", seed=3)
     assert after.status_code == 200, after.text
-    assert after.json()["distances"] == before.json()["distances"]
+    # Equal to the onnx_tolerance, not to the bit: `--runtime auto` times torch against ONNX Runtime
+    # at every start, so the two starts may serve the version with different runtimes.
+    assert after.json()["distances"] == pytest.approx(before.json()["distances"], rel=1e-4)
 
 
 def test_sim_workers_and_sac_get_their_rewards_over_zenoh_through_the_router(stack: Stack) -> None:
