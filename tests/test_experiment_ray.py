@@ -11,6 +11,7 @@ from __future__ import annotations
 import _thread
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -36,6 +37,22 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def auth_token(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """The cluster's token, in a file of the test's own (RAY_AUTH_TOKEN_PATH, inherited by every process).
+
+    Ray 2.61 starts a head with token authentication only where a token exists, and `ray.init()` of a
+    new local instance writes one to ~/.ray/auth_token: without this, the head works only on a machine
+    where something else once made that file, and the tests would write it into the user's home.
+    """
+    path = tmp_path_factory.mktemp("ray-auth") / "auth_token"
+    path.write_text(secrets.token_hex(32))  # the format `ray get-auth-token --generate` writes
+    path.chmod(0o600)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("RAY_AUTH_TOKEN_PATH", str(path))
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -213,6 +230,8 @@ def router(tmp_path: Path) -> Iterator[str]:
         process.wait(timeout=30)
 
 
+# Four tiny experiments (two backends, then a resume of each): 220 s on a 2-core box under load 5.
+@pytest.mark.timeout(600)
 def test_the_grid_gives_the_local_backends_table_and_a_resumed_sweep_runs_nothing(
     cluster: str, router: str, tmp_path: Path
 ) -> None:
@@ -286,6 +305,31 @@ def test_joining_keeps_the_experiments_sigterm_handler_and_a_bad_address_is_a_us
     assert done.returncode == 0, done.stderr[-3000:]
     assert "ray: 1 node(s), 2 CPUs" in done.stdout
     assert f"usage: --ray-address: cannot join the Ray cluster at {nobody}: " in done.stdout
+
+
+WRONG_TOKEN = """
+import sys
+from dpn.experiment_plan import ExperimentConfig, UsageError
+from dpn.experiment_ray import connected
+
+try:
+    with connected(ExperimentConfig(backend="ray", ray_address=sys.argv[1]), print):
+        print("joined")
+except UsageError as exc:
+    print("usage:", exc)
+"""
+
+
+def test_joining_with_another_clusters_token_is_a_usage_error(cluster: str, tmp_path: Path) -> None:
+    wrong = tmp_path / "auth_token"
+    wrong.write_text(secrets.token_hex(32))
+    done = subprocess.run(
+        [sys.executable, "-c", WRONG_TOKEN, cluster], capture_output=True, text=True, timeout=120,
+        env=dict(os.environ, RAY_AUTH_TOKEN_PATH=str(wrong), RAY_USAGE_STATS_ENABLED="0"),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "joined" not in done.stdout
+    assert f"usage: --ray-address: cannot join the Ray cluster at {cluster}: " in done.stdout
 
 
 def test_a_sac_run_tried_again_starts_from_its_spec_alone(tmp_path: Path) -> None:
