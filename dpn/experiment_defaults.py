@@ -20,19 +20,21 @@ from dpn.experiment_plan import ExperimentConfig
 
 
 class EnvSac(NamedTuple):
-    """An env's default tasks and SAC settings in `dpn experiment` (the same for every method)."""
+    """An env's default tasks, SAC settings (the same for every method) and training preset in `dpn experiment`."""
 
     tasks: str
     rl_steps: int
     learning_starts: int
     train_freq: int
     gradient_steps: int
+    preset: str = "cpu"
 
 
 ENV_SAC: dict[str, EnvSac] = {
     "reacher": EnvSac(tasks="0,1,2", rl_steps=20_000, learning_starts=100, train_freq=1, gradient_steps=1),
-    "pusher": EnvSac(tasks="0,1", rl_steps=10_000, learning_starts=1_000, train_freq=1, gradient_steps=1),
-    "rope": EnvSac(tasks="4,5", rl_steps=10_000, learning_starts=1_000, train_freq=1, gradient_steps=1),
+    # manipulation: DPN with the step-count term (docs/method.md, "A step-count term for manipulation").
+    "pusher": EnvSac("0,1", 10_000, learning_starts=1_000, train_freq=1, gradient_steps=1, preset="manipulation"),
+    "rope": EnvSac("4,5", 10_000, learning_starts=1_000, train_freq=1, gradient_steps=1, preset="manipulation"),
 }
 
 

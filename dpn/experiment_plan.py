@@ -27,7 +27,9 @@ PROGRESS = "progress.txt"
 
 # Dataset defaults per preset (episodes, image side): tiny for tests, cpu for what trains on 2 cores in
 # minutes (the trainer's measurements use 1500 episodes at 48 px), paper for the paper's appendix.
-PRESET_DATA: dict[str, tuple[int | None, int]] = {"tiny": (16, 32), "cpu": (1500, 48), "paper": (None, 64)}
+PRESET_DATA: dict[str, tuple[int | None, int]] = {
+    "tiny": (16, 32), "cpu": (1500, 48), "manipulation": (1500, 48), "paper": (None, 64),
+}  # fmt: skip
 
 
 class UsageError(Exception):
@@ -51,8 +53,8 @@ class ExperimentConfig(SacOptions):
     """Comma-separated fixed task indices; each task's goal image is registered on the service."""
     seeds: str = "0,1,2"
     """Comma-separated SAC seeds, run for every task and method."""
-    preset: Literal["tiny", "cpu", "paper"] = "cpu"
-    """Training preset of `dpn train` (and the dataset size unless --episodes/--size are given)."""
+    preset: Literal["tiny", "cpu", "manipulation", "paper"] = "cpu"
+    """Training preset of `dpn train` (and the dataset size unless --episodes/--size are given); pusher and rope: manipulation."""
     train_steps: int | None = None
     """Optimiser steps per trained method (default: the preset's)."""
     train_seed: int = 0

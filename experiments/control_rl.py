@@ -1,6 +1,10 @@
-"""SAC on an untrained encoder's reward, under an experiment's frozen settings: the control row in RL.
+"""SAC on an untrained encoder's reward, or on any exported model's, under an experiment's frozen settings.
 
     python experiments/control_rl.py --like runs/rope --init 0 --out runs/control-rl/rope
+    python experiments/control_rl.py --like runs/rope --model runs/models/dpnsteps-s0/1 --out runs/rl/dpnsteps
+
+With `--model`, that version folder is served (as model NAME, its folder's parent's name) instead
+of the control: a model trained outside an experiment, run under the experiment's settings.
 
 The control is `dpn eval-metric`'s untrained row (trainer.rank_scores.control_model: the architecture
 and Huber delta of the experiment's DPN model, weights drawn from `--init`), exported as model
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -54,6 +59,15 @@ def export_control(like: Path, init: int, repo: Path) -> dict[str, object]:
     return {"version": 1, "weights_sha256": sha256_file(folder / "encoder.safetensors")}
 
 
+def export_model(folder: Path, name: str, repo: Path) -> dict[str, object]:
+    """A version folder copied in as `repo`/NAME/1 (kept if it exists); its served identity."""
+    target = version_path(repo, name, 1)
+    if not target.exists():
+        load_version(folder)  # refuses a folder whose weights do not match its manifest
+        shutil.copytree(folder, target)
+    return {"version": 1, "weights_sha256": sha256_file(target / "encoder.safetensors")}
+
+
 def final_distance(folder: Path) -> float:
     return float(json.loads((folder / "result.json").read_text())["final_goal_distance"])
 
@@ -64,30 +78,39 @@ def main() -> int:
     )
     parser.add_argument("--like", type=Path, required=True, help="a finished dpn experiment's --out folder")
     parser.add_argument("--init", type=int, default=0, help="seed of the untrained weights")
+    parser.add_argument(
+        "--model", type=Path, help="a version folder to serve instead of the untrained control"
+    )
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
 
-    specs = sorted((args.like / "runs" / "dpn").glob("task*/seed*/spec.json"))
-    if not specs:
-        print(f"--like: no SAC runs under {args.like}/runs/dpn", file=sys.stderr)
+    # The SAC runs of the experiment's first method: every method's runs share the settings.
+    methods = sorted(p.name for p in (args.like / "runs").glob("*") if list(p.glob("task*/seed*/spec.json")))
+    if not methods:
+        print(f"--like: no SAC runs under {args.like}/runs", file=sys.stderr)
         return 2
-    identity = export_control(args.like, args.init, args.out / "models")
+    specs = sorted((args.like / "runs" / methods[0]).glob("task*/seed*/spec.json"))
+    name = args.model.parent.name if args.model else MODEL
+    if args.model:
+        identity = export_model(args.model, name, args.out / "models")
+    else:
+        identity = export_control(args.like, args.init, args.out / "models")
     base = [SacRunSpec.read(p.parent) for p in specs]
     tasks = sorted({s.task for s in base})
-    with serve(args.out / "models", args.out / "service", "zenoh", {MODEL: identity}) as service:
+    with serve(args.out / "models", args.out / "service", "zenoh", {name: identity}) as service:
         register_goals(service, base[0].env, tasks, sorted({s.image_size for s in base}))
         todo = []
         for spec in base:
             run = replace(
                 spec,
-                method=MODEL,
-                model=MODEL,
+                method=name,
+                model=name,
                 version=1,
                 weights_sha256=str(identity["weights_sha256"]),
                 zenoh_connect=(str(service.zenoh_endpoint),),
             )
-            folder = args.out / "runs" / MODEL / f"task{spec.task}" / f"seed{spec.seed}"
+            folder = args.out / "runs" / name / f"task{spec.task}" / f"seed{spec.seed}"
             if run.is_done(folder):
                 continue
             folder.mkdir(parents=True, exist_ok=True)
@@ -108,8 +131,8 @@ def main() -> int:
         return 1
     print("| reward | final true distance (m) | runs | per run (task, seed) |\n|---|---:|---:|---|")
     for method, root in (
-        ("control", args.out),
-        *((m, args.like) for m in ("dpn", "inverse", "vae", "pixel")),
+        (name, args.out),
+        *((m, args.like) for m in methods),
     ):
         folders = sorted((root / "runs" / method).glob(f"task*/seed*/{DONE}"))
         values = np.array([final_distance(f.parent) for f in folders])

@@ -153,13 +153,17 @@ class ConvSoftArgmaxEncoder(nn.Module):
     def feature_maps(self, images: torch.Tensor) -> torch.Tensor:
         return self.convs(normalize_images(images))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def points(self, images: torch.Tensor) -> torch.Tensor:
+        """The (x, y) feature points [B, 2C], weighted where the version has point weights; before the head."""
         points = self.softargmax(self.feature_maps(images))
         if self.point_weights is not None:
             # unflatten, not view(len(points), ...): a Python int from the shape would fix the batch size
             # of an ONNX export (metric/onnx_export.py); the values are the same.
             points = (points.unflatten(-1, (-1, 2)) * self.point_weights[:, None]).flatten(1)
-        return self.head(points)
+        return points
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.head(self.points(images))
 
 
 class PixelEncoder(nn.Module):

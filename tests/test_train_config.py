@@ -37,7 +37,7 @@ LOCATION_FIELDS = {
 }
 # Options added after the fixtures were recorded, with what a record without them means (their
 # TrainConfig default: the behaviour before they existed).
-ADDED_SINCE_FIXTURES = {"fail_fast_fraction": 0.0}
+ADDED_SINCE_FIXTURES = {"fail_fast_fraction": 0.0, "temporal_weight": 0.0}
 
 
 def test_the_recorded_training_config_is_predicted_exactly() -> None:
@@ -50,14 +50,17 @@ def test_the_recorded_training_config_is_predicted_exactly() -> None:
         )
         expected = config_dict(resolve_for_dataset(config, fixture["dataset"]))
         assert set(expected) == set(recorded) - {"world_size"} | set(ADDED_SINCE_FIXTURES), method
-        assert {k: v for k, v in expected.items() if k not in LOCATION_FIELDS} == {
+        added = {k for k in ADDED_SINCE_FIXTURES if k not in recorded}
+        assert all(expected[k] == ADDED_SINCE_FIXTURES[k] for k in added - {"fail_fast_fraction"}), method
+        assert {k: v for k, v in expected.items() if k not in LOCATION_FIELDS | added} == {
             k: v for k, v in recorded.items() if k not in LOCATION_FIELDS
         }, method
 
 
 def test_presets_are_the_values_they_were() -> None:
     before = json.loads((FIXTURES / "presets.json").read_text())
-    for preset in PRESET_NAMES:
+    assert set(PRESET_NAMES) - set(before) == {"manipulation"}  # a file of its own, `base = "cpu"`
+    for preset in (p for p in PRESET_NAMES if p != "manipulation"):
         base = before[preset]["dpn"]
         for method in METHOD_NAMES:
             # Then preset_config left `method` at dpn; now it names the method it is for.
@@ -67,6 +70,14 @@ def test_presets_are_the_values_they_were() -> None:
                 preset,
                 method,
             )
+    for method in METHOD_NAMES:  # manipulation is cpu but for what its file names
+        cpu, now = (
+            config_dict(preset_config("cpu", method)),
+            config_dict(preset_config("manipulation", method)),
+        )
+        changed = {k for k in now if now[k] != cpu[k]}
+        assert changed <= {"preset", "steps", "point_motion_power", "temporal_weight"}, (method, changed)
+        assert now["steps"] == 3000 and (method != "dpn" or now["temporal_weight"] > 0), method
     # A preset may turn an added option on (fail-fast: a run that learns never trips it, cpu.toml).
     assert preset_config("cpu").fail_fast_fraction == 0.3 and preset_config("tiny").fail_fast_fraction == 0.0
 
@@ -154,7 +165,7 @@ def help_text(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
 
 def test_help_shows_the_choices_and_the_methods_own_group(capsys: pytest.CaptureFixture[str]) -> None:
     text = help_text(capsys)
-    assert "{dpn,inverse,vae,pixel,temporal}" in text and "{paper,cpu,tiny}" in text
+    assert "{dpn,inverse,vae,pixel,temporal}" in text and "{paper,cpu,manipulation,tiny}" in text
     for group in ("encoder options", "validation options", "dpn options"):
         assert group in text
     assert "--beta" in text and "--n-plan-steps" in text and "--vae-beta" not in text

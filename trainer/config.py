@@ -30,7 +30,7 @@ from metric.reward import EXPORT_TRANSFORM, RewardTransform
 
 PlanInit = Literal["posterior", "prior", "zero"]
 MethodName = Literal["dpn", "inverse", "vae", "pixel", "temporal"]
-PresetName = Literal["paper", "cpu", "tiny"]
+PresetName = Literal["paper", "cpu", "manipulation", "tiny"]
 # The one spelling of the method names: trainer.methods registers these, `dpn experiment` imports them.
 METHOD_NAMES: tuple[MethodName, ...] = get_args(MethodName)
 PRESET_NAMES: tuple[PresetName, ...] = get_args(PresetName)
@@ -50,7 +50,7 @@ class RunOptions:
     method: MethodName = "dpn"
     """Which metric to learn (its own options: `dpn train --method M --help`)."""
     preset: PresetName = "cpu"
-    """Defaults to start from (trainer/presets/<name>.toml): paper (the paper's numbers), cpu (our measured winner), tiny (tests)."""
+    """Defaults to start from (trainer/presets/<name>.toml): paper (the paper's numbers), cpu (our measured winner on reacher), manipulation (cpu with DPN's step-count term: pusher, rope), tiny (tests)."""
     steps: int = 6000
     """Total optimiser steps (with --resume: the total to reach, counting the steps already done)."""
     repo: Path = Path("models")
@@ -143,6 +143,8 @@ class DPNOptions:
     """Export each feature point weighted by (its mean motion per step over training episodes / the largest)^this (0: unweighted; the paper)."""
     point_noise: float = 0.0
     """Std of Gaussian noise added to every feature-point coordinate of both frames in training, not validation (0: off; the paper)."""
+    temporal_weight: float = 0.0
+    """Weight of a step-count term: the temporal method's TD loss on a linear head over the feature points, then the served latent (0: off; the paper; docs/method.md)."""
 
 
 @dataclass(frozen=True)
@@ -260,13 +262,26 @@ def _replace(base: TrainConfig, values: Mapping[str, Any]) -> TrainConfig:
     return dataclasses.replace(base, **typed)
 
 
+def _merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """`base` with `over`'s values, tables merged key by key."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = (
+            _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        )
+    return out
+
+
 @functools.cache
 def preset_file(preset: str) -> dict[str, Any]:
-    """trainer/presets/<preset>.toml as read: its values, and under `method` each method's overrides."""
+    """trainer/presets/<preset>.toml as read: its values, and under `method` each method's overrides;
+    a file with `base = "NAME"` holds only what differs from that preset."""
     if preset not in PRESET_NAMES:
         raise UsageError(f"--preset: unknown preset {preset!r} (choose from {', '.join(PRESET_NAMES)})")
     with open(PRESET_DIR / f"{preset}.toml", "rb") as fh:
-        return tomllib.load(fh)
+        values = tomllib.load(fh)
+    base = values.pop("base", None)
+    return values if base is None else _merged(preset_file(str(base)), values)
 
 
 def preset_config(preset: str, method: str = "dpn") -> TrainConfig:

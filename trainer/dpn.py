@@ -15,14 +15,19 @@ where the defaults depart from the paper and why.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from metric.encoder import build_encoder
 from metric.reward import huber
+from sim.dataset import SegmentSampler
+from trainer.dpn_steps import StepCountTerm, served_encoder_config
 from trainer.methods import Batch, Method
+from trainer.temporal import GoalSampler
 
 if TYPE_CHECKING:
     from trainer.config import TrainConfig
@@ -72,8 +77,10 @@ class DPN(Method):
         if config.point_noise < 0:
             raise ValueError("point_noise must be >= 0")
         self.config = config
-        self.encoder_config = config.encoder
-        self.encoder = build_encoder(config.encoder)
+        self.encoder_config = served_encoder_config(config, horizon)
+        self.encoder = build_encoder(self.encoder_config)
+        # The planner plans on the feature points; with the step-count term a head over them is served.
+        self.steps = StepCountTerm(config, self.encoder) if config.temporal_weight > 0 else None
         self.action_dim, self.horizon = action_dim, horizon
         x_dim, z_dim, act = config.encoder.latent_dim, config.latent_action_dim, config.mlp_activation
         if config.join_state and config.state_dim < 1:
@@ -98,10 +105,19 @@ class DPN(Method):
         # The step plan_points starts at; with a gate, unknown (None) until a validation opens it.
         self.plan_points_start = None if config.plan_points_gate > 0 else config.plan_points_from
 
+    def segment_sampler(
+        self, episodes: Mapping[str, np.ndarray], indices: np.ndarray, horizon: int
+    ) -> SegmentSampler | GoalSampler:
+        """trainer.train's hook: with the step-count term, single steps with hindsight goals."""
+        if self.steps is None:
+            return SegmentSampler(episodes, indices, horizon)
+        return GoalSampler(episodes, indices, self.steps.future_fraction)
+
     # -- the model ---------------------------------------------------------------------------------
 
     def encode_pair(self, batch: Batch) -> tuple[Tensor, Tensor]:
-        x = self.encoder(torch.cat((batch.obs_start, batch.obs_end)))
+        images = torch.cat((batch.obs_start, batch.obs_end))
+        x = self.encoder(images) if self.steps is None else self.encoder.points(images)  # type: ignore[operator]
         x_start, x_goal = x.chunk(2)
         return x_start, x_goal
 
@@ -136,7 +152,8 @@ class DPN(Method):
         the full sum. None (all points, weight 1) when plan_points is 0 or covers every point, and
         before step `plan_points_from` or, with `plan_points_gate`, before a validation opened it.
         """
-        n_points, k = self.encoder_config.latent_dim // 2, self.config.plan_points
+        # The points the planner plans on (config.encoder), not a served head over them.
+        n_points, k = self.config.encoder.latent_dim // 2, self.config.plan_points
         if k <= 0 or k >= n_points or self.plan_points_start is None or self.step < self.plan_points_start:
             return None
         kept = torch.rand(batch_size, n_points, device=device).argsort(dim=1)[:, :k]
@@ -337,6 +354,12 @@ class DPN(Method):
         metrics = dict(
             zip(("loss", "nll", "kl", "action_mse", "plan_before", "plan_after"), terms, strict=True)
         )
+        if self.steps is not None:
+            steps_loss, steps_logs = self.steps.loss(self.encoder, batch)
+            loss = loss + self.config.temporal_weight * steps_loss
+            metrics.update(
+                steps_logs, loss=metrics["loss"] + self.config.temporal_weight * steps_logs["steps_loss"]
+            )
         return loss, metrics
 
     def validate(self, batch: Batch) -> dict[str, float]:
@@ -347,7 +370,10 @@ class DPN(Method):
         with torch.enable_grad():
             plan = self.plan(x_start, x_goal, z0, create_graph=False, state=batch.state_start)
         with torch.no_grad():
-            return self._validation_metrics(batch, x_start, plan, z0)
+            metrics = self._validation_metrics(batch, x_start, plan, z0)
+            if self.steps is not None:
+                metrics.update(self.steps.validate(self.encoder, batch))
+            return metrics
 
     def _validation_metrics(self, batch: Batch, x_start: Tensor, plan: Plan, z0: Tensor) -> dict[str, float]:
         predicted = self.decoder(plan.z.detach())
@@ -373,6 +399,8 @@ class DPN(Method):
 
     def set_step(self, step: int) -> None:
         self.step = step
+        if self.steps is not None and step > 0:  # as --method temporal: Polyak before each step but the first
+            self.steps.update_target(self.encoder)
 
     def after_validation(self, step: int, metrics: dict[str, float]) -> str | None:
         # From scratch, few points push every point to the upper arm before the elbow is learned

@@ -93,6 +93,56 @@ def spearman(a: Tensor, b: Tensor) -> float:
     return float((ra * rb).sum() / (ra.norm() * rb.norm()).clamp_min(1e-12))
 
 
+def polyak(target: torch.nn.Module, encoder: torch.nn.Module, rate: float) -> None:
+    """Move the target encoder's weights `rate` of the way to the encoder's."""
+    with torch.no_grad():
+        for p_bar, p in zip(target.parameters(), encoder.parameters(), strict=True):
+            p_bar.lerp_(p, rate)
+
+
+def frozen_copy(encoder: torch.nn.Module) -> torch.nn.Module:
+    target = copy.deepcopy(encoder)
+    for p in target.parameters():
+        p.requires_grad_(False)
+    return target
+
+
+def step_count_terms(
+    encoder: torch.nn.Module, target: torch.nn.Module, batch: Batch, delta: float, gamma: float, tau: float
+) -> tuple[Tensor, Tensor, dict[str, float]]:
+    """The expectile TD loss of V(o, g) = -d(f(o), f(g)) on a batch with goals; also d and the logged terms.
+
+    Used by `--method temporal` and by DPN's step-count term (`--temporal-weight`).
+    """
+    if batch.goal is None:
+        raise ValueError("the step-count loss needs batches with goals (GoalSampler's)")
+    with torch.no_grad():
+        emb = target(torch.cat([batch.obs_start, batch.obs_end, batch.goal]))
+        x, x_next, x_goal = emb.chunk(3)
+        q = -1.0 + gamma * -distance(x_next, x_goal, delta, "sum")
+        adv = q - -distance(x, x_goal, delta, "sum")
+    both = encoder(torch.cat([batch.obs_start, batch.goal]))
+    v = -distance(both[: len(batch.obs_start)], both[len(batch.obs_start) :], delta, "sum")
+    weight = torch.where(adv >= 0, tau, 1.0 - tau)
+    loss = (weight * (q - v).pow(2)).mean()
+    logs = {"loss": loss.item(), "v_mean": v.mean().item(), "adv_pos": (adv >= 0).float().mean().item()}
+    return loss, -v.detach(), logs
+
+
+def step_count_checks(d: Tensor, batch: Batch) -> dict[str, float]:
+    """What validation logs of the distance d to the batch's goals: its rank of in-episode offsets, its means."""
+    assert batch.goal_steps is not None
+    logs: dict[str, float] = {}
+    future = batch.goal_steps > 0
+    if int(future.sum()) > 2:
+        # Within-episode steps upper-bound the true distance; how well d ranks them is the readable check.
+        logs["future_goal_spearman"] = spearman(d[future], batch.goal_steps[future].double())
+        logs["d_future"] = d[future].mean().item()
+    if int((~future).sum()) > 0:
+        logs["d_random"] = d[~future].mean().item()
+    return logs
+
+
 class TemporalDistance(Method):
     """f trained so that the served distance d(f(o), f(g)) tracks the steps from o to g."""
 
@@ -121,9 +171,7 @@ class TemporalDistance(Method):
         # A linear head unbounds the latent; 0 keeps the points themselves (an ablation).
         self.encoder_config = dataclasses.replace(base, head_dim=int(cfg.temporal_head_dim))
         self.encoder = build_encoder(self.encoder_config)
-        self.target = copy.deepcopy(self.encoder)
-        for p in self.target.parameters():
-            p.requires_grad_(False)
+        self.target = frozen_copy(self.encoder)
         self.delta = float(cfg.huber_delta)
         self.gamma = float(cfg.temporal_discount)
         self.tau = float(cfg.temporal_expectile)
@@ -139,27 +187,10 @@ class TemporalDistance(Method):
     def set_step(self, step: int) -> None:
         # Polyak update before each step but the first; equal to updating after each optimiser step.
         if step > 0:
-            with torch.no_grad():
-                for p_bar, p in zip(self.target.parameters(), self.encoder.parameters(), strict=True):
-                    p_bar.lerp_(p, self.ema)
-
-    def value(self, encoder: torch.nn.Module, obs: Tensor, goal: Tensor) -> Tensor:
-        both = encoder(torch.cat([obs, goal]))
-        return -distance(both[: len(obs)], both[len(obs) :], self.delta, "sum")
+            polyak(self.target, self.encoder, self.ema)
 
     def _terms(self, batch: Batch) -> tuple[Tensor, Tensor, dict[str, float]]:
-        if batch.goal is None:
-            raise ValueError("temporal needs batches with goals (its segment_sampler's)")
-        with torch.no_grad():
-            emb = self.target(torch.cat([batch.obs_start, batch.obs_end, batch.goal]))
-            x, x_next, x_goal = emb.chunk(3)
-            q = -1.0 + self.gamma * -distance(x_next, x_goal, self.delta, "sum")
-            adv = q - -distance(x, x_goal, self.delta, "sum")
-        v = self.value(self.encoder, batch.obs_start, batch.goal)
-        weight = torch.where(adv >= 0, self.tau, 1.0 - self.tau)
-        loss = (weight * (q - v).pow(2)).mean()
-        logs = {"loss": loss.item(), "v_mean": v.mean().item(), "adv_pos": (adv >= 0).float().mean().item()}
-        return loss, -v.detach(), logs
+        return step_count_terms(self.encoder, self.target, batch, self.delta, self.gamma, self.tau)
 
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, float]]:
         loss, _, logs = self._terms(batch)
@@ -168,12 +199,4 @@ class TemporalDistance(Method):
     @torch.no_grad()
     def validate(self, batch: Batch) -> dict[str, float]:
         _, d, logs = self._terms(batch)
-        assert batch.goal_steps is not None
-        future = batch.goal_steps > 0
-        if int(future.sum()) > 2:
-            # Within-episode steps upper-bound the true distance; how well d ranks them is the readable check.
-            logs["future_goal_spearman"] = spearman(d[future], batch.goal_steps[future].double())
-            logs["d_future"] = d[future].mean().item()
-        if int((~future).sum()) > 0:
-            logs["d_random"] = d[~future].mean().item()
-        return logs
+        return {**logs, **step_count_checks(d, batch)}
