@@ -33,8 +33,12 @@ class EnvSac(NamedTuple):
 ENV_SAC: dict[str, EnvSac] = {
     "reacher": EnvSac(tasks="0,1,2", rl_steps=20_000, learning_starts=100, train_freq=1, gradient_steps=1),
     # manipulation: DPN with the step-count term (docs/method.md, "A step-count term for manipulation").
-    "pusher": EnvSac("0,1", 10_000, learning_starts=1_000, train_freq=1, gradient_steps=1, preset="manipulation"),
-    "rope": EnvSac("4,5", 10_000, learning_starts=1_000, train_freq=1, gradient_steps=1, preset="manipulation"),
+    "pusher": EnvSac(
+        "0,1", 10_000, learning_starts=1_000, train_freq=1, gradient_steps=1, preset="manipulation"
+    ),
+    "rope": EnvSac(
+        "4,5", 10_000, learning_starts=1_000, train_freq=1, gradient_steps=1, preset="manipulation"
+    ),
 }
 
 
