@@ -3,7 +3,8 @@
 Without the term DPN's points move onto the pusher, and its distance ranks the target's below an
 untrained encoder's (docs/ablations/manipulation.md); with it, the served distance must rank the
 target's distance above the untrained encoder's. One `dpn collect` of 300 random pusher episodes
-(32 px) and one 600-step `dpn train` on one thread: about a minute of one core.
+(32 px) and one 600-step `dpn train` (the tiny preset with the manipulation preset's term) on one
+thread: about a minute of one core.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ def evaluated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
         collect(["--env", "pusher", "--episodes", "300", "--size", "32", "--seed", "0", "--out", str(data)])
         == 0
     )
-    argv = ["--data", str(data), "--method", "dpn", "--preset", "tiny", "--temporal-weight", "1", "--steps", "600",
+    weight = str(preset_config("manipulation").temporal_weight)  # the preset's term on the tiny preset
+    argv = ["--data", str(data), "--method", "dpn", "--preset", "tiny", "--temporal-weight", weight, "--steps", "600",
             "--val-every", "600", "--seed", "0", "--repo", str(root / "models"), "--name", "dpn", "--out", str(root / "run")]  # fmt: skip
     assert train(argv) == 0
     out = root / "eval"
@@ -49,7 +51,8 @@ def evaluated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 def test_the_served_distance_ranks_the_target_above_an_untrained_encoders(evaluated: dict[str, Any]) -> None:
     rows = {row["method"]: row["spearman"] for row in evaluated["metrics"]["rows"]}
     trained, control = rows["dpn"], rows["control"]
-    # Measured: 0.85 / 0.88 against the control's 0.42 / 0.43; DPN without the term, 0.07 / 0.18.
+    # Measured at weight 10: 0.97 / 0.97 (training seed 1: 0.83 / 0.85) against the control's 0.42 / 0.43;
+    # at weight 1, 0.85 / 0.88 and seed 1 0.28 / 0.27; without the term (300 steps) 0.07 / 0.18.
     for column in ("pairs", "goals"):
         assert trained[column] > control[column] + 0.15, (column, trained, control)
         assert trained[column] > 0.6, (column, trained)
@@ -60,7 +63,9 @@ def test_the_export_serves_the_head_and_the_state_holds_the_target(evaluated: di
     version = load_version(version_path(root / "models", "dpn", 1))
     config = version.manifest.encoder_config()
     assert config.head_dim == PRESETS["tiny"].temporal_head_dim and not config.feature_points
-    assert version.manifest.training_config["temporal_weight"] == 1.0
+    assert (
+        version.manifest.training_config["temporal_weight"] == preset_config("manipulation").temporal_weight
+    )
     header = (root / "run" / "val.csv").read_text().splitlines()[0].split(",")
     assert {"steps_loss", "steps_future_goal_spearman", "action_mse_d0"} <= set(header)
 
