@@ -26,6 +26,7 @@ from metric.encoder import build_encoder
 from metric.reward import huber
 from sim.dataset import SegmentSampler
 from trainer.dpn_steps import StepCountTerm, served_encoder_config
+from trainer.dpn_validation import kl_to_prior, validation_metrics
 from trainer.methods import Batch, Method
 from trainer.temporal import GoalSampler
 
@@ -336,7 +337,7 @@ class DPN(Method):
             noise = self.config.point_noise
             x_start, x_goal = (x + noise * torch.randn_like(x) for x in (x_start, x_goal))
         mean, log_std = self.posterior(batch.actions)
-        kl = (0.5 * (mean**2 + (2 * log_std).exp() - 1.0) - log_std).sum(dim=(1, 2)).mean()
+        kl = kl_to_prior(mean, log_std)
         if self.config.plan_init == "posterior":
             z0 = mean + log_std.exp() * torch.randn_like(mean)
         elif self.config.plan_init == "prior":
@@ -376,26 +377,12 @@ class DPN(Method):
             return metrics
 
     def _validation_metrics(self, batch: Batch, x_start: Tensor, plan: Plan, z0: Tensor) -> dict[str, float]:
-        predicted = self.decoder(plan.z.detach())
-        unplanned = self.decoder(z0)
         mean, log_std = self.posterior(batch.actions)
-        kl = (0.5 * (mean**2 + (2 * log_std).exp() - 1.0) - log_std).sum(dim=(1, 2)).mean()
-        err = (predicted - batch.actions).pow(2).mean(dim=(0, 1))
-        err_unplanned = (unplanned - batch.actions).pow(2).mean(dim=(0, 1))
-        err_summed = (predicted.sum(1) - batch.actions.sum(1)).pow(2).mean(dim=0)
-        metrics = {
-            "action_mse": float(err.mean()),
-            "kl": float(kl),
-            "plan_before": float(plan.loss_before),
-            "plan_after": float(plan.loss_after),
-            # Spread of the feature points across images: ~0 means a degenerate encoder (all points alike).
-            "feature_std": float(x_start.std(dim=0).mean()),
-        }
-        for i in range(self.action_dim):
-            metrics[f"action_mse_d{i}"] = float(err[i])
-            metrics[f"action_mse_noplan_d{i}"] = float(err_unplanned[i])
-            metrics[f"summed_action_mse_d{i}"] = float(err_summed[i])
-        return metrics
+        predicted, unplanned = self.decoder(plan.z.detach()), self.decoder(z0)
+        kl = kl_to_prior(mean, log_std)
+        return validation_metrics(
+            predicted, unplanned, batch.actions, kl, plan.loss_before, plan.loss_after, x_start
+        )
 
     def set_step(self, step: int) -> None:
         self.step = step
