@@ -305,8 +305,18 @@ def _gym_meta(cfg: CollectConfig, gym: GymSpec) -> tuple[dict[str, Any], str, di
     probe = GymSource(gym)  # renders one frame: the manifest says whether frames are resized
     try:
         fields = probe.manifest_fields()
+        limit = probe.time_limit
     finally:
         probe.close()
+    assert cfg.length is not None  # _resolve
+    if limit is not None and cfg.length * cfg.action_repeat > limit:
+        # Every episode would be cut short and redrawn until MAX_ATTEMPTS: say why before any work.
+        raise ValueError(
+            f"--length {cfg.length} x --action-repeat {cfg.action_repeat} = "
+            f"{cfg.length * cfg.action_repeat} env steps, past gym:{gym.env_id}'s time limit of {limit}; "
+            f"raise it with --env-kwargs '{{\"max_episode_steps\": {cfg.length * cfg.action_repeat}}}' "
+            "or collect shorter episodes"
+        )
     meta = {
         "env": cfg.env,
         "env_id": gym.env_id,  # gymnasium.make(env_id, render_mode="rgb_array", **env_kwargs) rebuilds it

@@ -276,6 +276,13 @@ class GymSource:
     def close(self) -> None:
         self.env.close()
 
+    @property
+    def time_limit(self) -> int | None:
+        """The env steps gymnasium's TimeLimit allows an episode (None: no limit)."""
+        spec = getattr(self.env, "spec", None)
+        limit = getattr(spec, "max_episode_steps", None)
+        return int(limit) if isinstance(limit, int) else None
+
     def manifest_fields(self) -> dict[str, Any]:
         """What the manifest records about the env, its actions and its frames."""
         self.reset(seed=0)

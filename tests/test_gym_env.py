@@ -207,7 +207,11 @@ def raising_points(env: object) -> dict[str, list[float]]:
         (["--true-pos", "sim.gym_points:nothing"], "has no function 'nothing'"),
         (["--true-pos", f"{__name__}:bad_points"], "2 or 3 coordinates"),
         (["--true-pos", f"{__name__}:raising_points"], "raised RuntimeError: no points here"),
-        (["--env-kwargs", '{"max_episode_steps": 2}'], "the env ended 20 random episodes"),
+        (["--env-kwargs", '{"max_episode_steps": 2}'], "past gym:Pusher-v5's time limit of 2"),
+        (
+            ["--env-kwargs", '{"max_episode_steps": 5}', "--action-repeat", "2"],
+            """= 6 env steps, past gym:Pusher-v5's time limit of 5; raise it with --env-kwargs '{"max_episode_steps": 6}'""",
+        ),
         (["--env", "reacher", "--true-pos", POINTS], "--true-pos: only for --env gym:<id>"),
         (["--camera", "overhead"], "--camera overhead: gym:Pusher-v5 has no cameras of its own"),
         (["--camera", "3"], "--camera 3: gym:Pusher-v5 has no cameras of its own"),
