@@ -90,7 +90,8 @@ class SacRunSpec:
             raise SpecError(f"{where}: {', '.join(problems)} (a SAC run spec has {', '.join(expected)})")
         sac = SacOptions(**{k: record[k] for k in _SAC})
         own = {k: record[k] for k in (*_HEAD, *_TAIL_BEFORE_SAC, "image_size", *_TRANSFORMS) if k in record}
-        return cls(**own | {"zenoh_connect": tuple(record["zenoh_connect"]), "sac": sac})
+        parts: dict[str, Any] = {"zenoh_connect": tuple(record["zenoh_connect"]), "sac": sac}
+        return cls(**own | parts)
 
     def write(self, folder: Path) -> None:
         write_json(folder / SPEC, self.to_dict())

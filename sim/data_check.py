@@ -226,15 +226,22 @@ def _advice(report: CheckReport) -> list[str]:
     if report.verdict in ("ok", "unmeasured"):
         return []
     weak = [i for i, v in enumerate(report.verdicts) if v != "ok"]
-    advice = []
-    if all(v == "none" for v in report.verdicts) and not report.little_motion:
-        advice.append(
-            "the frames move but the probe reads no action from them: too few episodes for it, or the "
-            "motion is not the actions' (distractors, a moving camera)"
-        )
+    if report.little_motion:
+        advice = [
+            f"actions in dims {weak} barely show in the frames: one step moves what the camera sees by "
+            f"~{report.displacement:.1f} px; DPN recovers an action from the pair of frames around it"
+        ]
+    else:
+        # A torque-driven arm (gym's Reacher-v5, Pusher-v5) reads so: its frames move, but one step
+        # shows mostly the speed the arm already had (docs/data.md, "Checking a dataset").
+        advice = [
+            f"the frames move (~{report.displacement:.1f} px per step) but the probe reads little of the "
+            f"actions in dims {weak}: too few episodes for it, motion that is not the actions' "
+            "(distractors, a moving camera), or actions that set forces or torques, whose step shows "
+            "mostly the speed the scene already had (their share grows with the action repeat); "
+            "experiments/action_visibility.py measures what each dim changes in view (MuJoCo envs)"
+        ]
     advice += [
-        f"actions in dims {weak} barely show in the frames: one step moves what the camera sees by "
-        f"~{report.displacement:.1f} px; DPN recovers an action from the pair of frames around it",
         f"hold each action for several env steps: dpn collect --action-repeat K (now "
         f"{report.action_repeat}; K x the motion per recorded step)",
         "render larger or closer: --size (up to 128), a --camera nearer the effector, or the env's own "

@@ -62,6 +62,15 @@ def test_frames_that_move_with_the_actions_pass() -> None:
     assert min(report.r2) > 0.5 and report.displacement > 1.5 and not report.advice
 
 
+def test_frames_that_move_without_showing_the_actions_are_not_called_still() -> None:
+    # What a torque-driven arm reads as: motion in every frame, none of it the recorded action's.
+    images, actions = blob_episodes(moving=True)
+    report = check_arrays(images, np.random.default_rng(1).permutation(actions))
+    assert report.verdict != "ok" and not report.little_motion and report.displacement > 1.5
+    text = "\n".join(report.lines())
+    assert "the frames move" in text and "barely show" not in text and "action_visibility.py" in text
+
+
 def test_a_small_dataset_gets_no_verdict_and_an_old_one_reads_repeat_1(tmp_path: Path) -> None:
     images, actions = blob_episodes(moving=False)
     out = write_dataset(tmp_path / "few", images[:20], actions[:20])

@@ -54,6 +54,16 @@ def test_alphas_receive_gradients_and_change(reacher: Path) -> None:
     assert torch.all(model.alphas.detach() != before)
 
 
+def test_latent_action_size_follows_the_actions_unless_set() -> None:
+    # A 7-joint arm's random torques need 7 latent dims to be decoded; 2 would leave 5 at the floor.
+    arm = DPN(tiny(), action_dim=7, horizon=1)
+    assert arm.config.latent_action_dim == 7
+    assert arm.decoder[-1].out_features == 7 and arm.inference[-1].out_features == 14
+    assert DPN(tiny(latent_action_dim=3), action_dim=7, horizon=1).config.latent_action_dim == 3
+    with pytest.raises(ValueError, match="latent_action_dim >= 1"):
+        DPN(tiny(latent_action_dim=-1), action_dim=7, horizon=1)
+
+
 def test_fixed_alphas_keep_their_init_while_the_rest_learns(reacher: Path) -> None:
     torch.manual_seed(0)
     model = DPN(tiny(learn_alpha=False, alpha_init=0.05), action_dim=2, horizon=1)
@@ -274,7 +284,7 @@ def test_explicit_planner_matches_autograd_in_float64(changes: dict[str, object]
     config = tiny(**changes)
     fast, reference = (m.double() for m in two_planners(config))
     gen = torch.Generator().manual_seed(2)
-    b, h, z_dim, x_dim = 8, config.horizon, config.latent_action_dim, config.encoder.latent_dim
+    b, h, z_dim, x_dim = 8, config.horizon, fast.config.latent_action_dim, config.encoder.latent_dim
     inputs = [torch.randn(*shape, generator=gen, dtype=torch.float64) for shape in ((b, x_dim),) * 2]
     inputs += [
         torch.randn(b, h, z_dim, generator=gen, dtype=torch.float64),

@@ -38,6 +38,9 @@ LOCATION_FIELDS = {
 # Options added after the fixtures were recorded, with what a record without them means (their
 # TrainConfig default: the behaviour before they existed).
 ADDED_SINCE_FIXTURES = {"fail_fast_fraction": 0.0, "temporal_weight": 0.0}
+# Values changed on purpose since: 0 lets the dataset decide, which gives every 2-D env of the
+# fixtures the 2 it had (test_resolve_for_dataset_fills_what_the_dataset_decides).
+CHANGED_SINCE_FIXTURES = {"latent_action_dim": 0}
 
 
 def test_the_recorded_training_config_is_predicted_exactly() -> None:
@@ -65,6 +68,7 @@ def test_presets_are_the_values_they_were() -> None:
         for method in METHOD_NAMES:
             # Then preset_config left `method` at dpn; now it names the method it is for.
             expected = {**base, **(before[preset][method] if method != "dpn" else {}), "method": method}
+            expected.update(CHANGED_SINCE_FIXTURES)
             now = config_dict(preset_config(preset, method))
             assert {k: v for k, v in now.items() if k not in ADDED_SINCE_FIXTURES} == expected, (
                 preset,
@@ -83,8 +87,14 @@ def test_presets_are_the_values_they_were() -> None:
 
 
 def test_resolve_for_dataset_fills_what_the_dataset_decides() -> None:
-    config = resolve_for_dataset(preset_config("cpu"), {"image_size": 32, "state_dim": 4})
-    assert (config.encoder.image_size, config.state_dim) == (32, 4)
+    config = resolve_for_dataset(preset_config("cpu"), {"image_size": 32, "state_dim": 4, "action_dim": 7})
+    assert (config.encoder.image_size, config.state_dim, config.latent_action_dim) == (32, 4, 7)
+    imported = {"image_size": 32, "arrays": {"actions": {"shape": [9, 3]}, "states": {"shape": [10, 4]}}}
+    assert resolve_for_dataset(preset_config("cpu"), imported).latent_action_dim == 3
+    fixed = dataclasses.replace(preset_config("cpu"), latent_action_dim=2)
+    assert (
+        resolve_for_dataset(fixed, {"image_size": 32, "state_dim": 4, "action_dim": 7}).latent_action_dim == 2
+    )
     no_state = dataclasses.replace(preset_config("cpu"), join_state=False)
     assert resolve_for_dataset(no_state, {"image_size": 32, "state_dim": 4}).state_dim == 0
     with pytest.raises(UsageError, match="--join-state"):
@@ -137,7 +147,7 @@ def test_every_method_name_has_a_factory() -> None:
 def test_train_config_defaults_are_a_valid_record_and_what_they_were() -> None:
     assert config_from_dict(config_dict(TrainConfig())) == TrainConfig()
     before = json.loads((FIXTURES / "defaults.json").read_text())["defaults"]
-    assert config_dict(TrainConfig()) == {**before, **ADDED_SINCE_FIXTURES}
+    assert config_dict(TrainConfig()) == {**before, **ADDED_SINCE_FIXTURES, **CHANGED_SINCE_FIXTURES}
 
 
 def test_every_preset_file_sets_every_option_it_decides() -> None:

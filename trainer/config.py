@@ -109,8 +109,9 @@ class DPNOptions:
     """g predicts x_{t+1} - x_t instead of x_{t+1} (the paper: False)."""
     dynamics_init_scale: float = 0.1
     """With residual_dynamics: scale of g's last-layer init, so g starts close to x_hat = x."""
-    latent_action_dim: int = 2
-    """Size of the latent action z per step."""
+    latent_action_dim: int = 0
+    """Size of the latent action z per step; 0: the dataset's action dim (a smaller z cannot carry
+    independent random actions, so a fixed 2 left 5 of a 7-joint arm's dims undecodable)."""
     beta: float = 0.5
     """Weight of KL(q(z|a) || N(0, I)) (the paper: 0.5)."""
     decoder_std: float = 1.0

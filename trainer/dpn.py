@@ -14,6 +14,7 @@ where the defaults depart from the paper and why.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, NamedTuple
@@ -71,6 +72,8 @@ class DPN(Method):
 
     def __init__(self, config: TrainConfig, action_dim: int, horizon: int) -> None:
         super().__init__()
+        if config.latent_action_dim == 0:  # the presets: one latent dim per action dim
+            config = dataclasses.replace(config, latent_action_dim=action_dim)
         if config.latent_action_dim < 1 or config.n_plan_steps < 0 or config.decoder_std <= 0:
             raise ValueError("latent_action_dim >= 1, n_plan_steps >= 0 and decoder_std > 0 are required")
         if (config.plan_points or config.point_noise) and not config.encoder.feature_points:

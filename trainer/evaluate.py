@@ -253,7 +253,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     val, fraction, split_seed = _split(dataset, cfg, models)
 
     metrics = {f"{m.manifest.name}:{m.manifest.version}": MetricModel.from_loaded(m) for m in models}
-    rows = [
+    rows: list[dict[str, Any]] = [
         _row(label, m.manifest.method, label, m.manifest.latent_dim, m.manifest.steps_trained)
         | {"dataset_fingerprint": m.manifest.dataset_fingerprint}
         for label, m in zip(metrics, models, strict=True)
