@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.gym_env import GymSpec, make_gym_env, to_square
+from sim.gym_env import GymSource, GymSpec
 
 
 def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarray, np.ndarray]:
@@ -31,32 +31,37 @@ def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarra
     manifest = json.loads((data / "dataset.json").read_text())
     if not str(manifest.get("env", "")).startswith("gym:"):
         raise SystemExit(f"--data {data}: not a `dpn collect --env gym:<id>` dataset")
+    # The step budget of one trial outlasts an episode's: lift the env's time limit for the probe.
     kwargs = {k: v for k, v in manifest["env_kwargs"].items() if k not in ("width", "height")}
+    control = manifest.get("action_scale", {})
+    joint_velocity = control.get("kind") == "joint-velocity"
     spec = GymSpec(
         manifest["env_id"],
-        json.dumps(kwargs),
+        json.dumps({**kwargs, "max_episode_steps": 10**6}),
         tuple(manifest.get("imports", [])),
         int(manifest["image_size"]),
         manifest.get("camera"),
+        control="joint-velocity" if joint_velocity else "env",
+        joint_speed=float(control.get("joint_speed", 2.0)),
     )
-    env, _ = make_gym_env(spec)
-    unwrapped = env.unwrapped
+    source = GymSource(spec)  # the collection's own action semantics: scaled, or target joint speeds
+    unwrapped = source.env.unwrapped
     if not hasattr(unwrapped, "set_state"):
         raise SystemExit(f"gym:{spec.env_id}: has no set_state(qpos, qvel); only MuJoCo envs are measured")
     repeat, length = int(manifest.get("action_repeat", 1)), int(manifest["length"])
-    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    low, high = source.action_space.low.astype(np.float64), source.action_space.high.astype(np.float64)
     rng = np.random.default_rng(seed)
 
     def frame() -> np.ndarray:
-        return to_square(env.render(), spec.size).astype(np.float64)
+        return source.render().astype(np.float64)
 
     def step(action: np.ndarray) -> None:
         for _ in range(repeat):
-            env.step(action)
+            source.step(action)
 
     step_change, flip, flip_pixels = [], np.zeros(len(low)), np.zeros(len(low))
     for trial in range(trials):
-        env.reset(seed=seed + trial)
+        source.reset(seed=seed + trial)
         for _ in range(int(rng.integers(0, length))):  # a state from anywhere along an episode
             step(rng.uniform(low, high))
         qpos, qvel = unwrapped.data.qpos.copy(), unwrapped.data.qvel.copy()
@@ -75,7 +80,7 @@ def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarra
         unwrapped.set_state(qpos, qvel)
         step(shared)
         step_change.append(np.abs(frame() - before).mean())
-    env.close()
+    source.close()
     return float(np.mean(step_change)), flip, flip_pixels
 
 

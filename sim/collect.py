@@ -24,7 +24,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple
 
 import gymnasium
 import numpy as np
@@ -98,6 +98,11 @@ class CollectConfig:
     """gym:<id> only: module:function of the unwrapped env returning {name: 2-D or 3-D point}, for eval"""
     action_repeat: int = 1
     """hold each random action for this many env steps, recorded once (frames: every K-th; docs/data.md)"""
+    control: Literal["env", "joint-velocity"] = "env"
+    """gym:<id> only: the env's own actions, or target joint speeds held by a P loop on its motors
+    (torque-driven MuJoCo arms; sim/gym_control.py)"""
+    joint_speed: float = 2.0
+    """gym:<id> with --control joint-velocity: the joint speed of action 1 (rad/s)"""
     seed: int = 0
     """base seed; episode i depends only on (seed, i)"""
     workers: int = 1
@@ -172,6 +177,7 @@ def _resolve(cfg: CollectConfig) -> CollectConfig:
                 ("--import", bool(cfg.imports)),
                 ("--camera", cfg.camera is not None),
                 ("--true-pos", cfg.true_pos is not None),
+                ("--control", cfg.control != "env"),
             )
             if value
         ]
@@ -218,6 +224,8 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
             cfg.size,
             cfg.camera,
             cfg.true_pos,
+            cfg.control,
+            cfg.joint_speed,
         )
         meta, env_id, env_kwargs = _gym_meta(cfg, gym)
     else:

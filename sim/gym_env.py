@@ -21,6 +21,8 @@ import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
+from sim.gym_control import JointVelocityControl
+
 PREFIX = "gym:"
 MAX_ATTEMPTS = 20
 """Episodes redrawn (with a new seed) when the env ends one early, before collection gives up."""
@@ -47,6 +49,8 @@ class GymSpec:
     size: int = 64
     camera: str | None = None
     true_pos: str | None = None
+    control: str = "env"  # sim.gym_control.CONTROLS: the env's own actions, or target joint speeds
+    joint_speed: float = 2.0  # with control "joint-velocity": the speed of a = 1
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -212,6 +216,13 @@ class GymSource:
         assert isinstance(box, spaces.Box)  # make_gym_env checked it
         self.low, self.high = box.low.astype(np.float64), box.high.astype(np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=box.shape, dtype=np.float32)
+        self.joint_control = None
+        if spec.control == "joint-velocity":
+            try:
+                self.joint_control = JointVelocityControl(self.env.unwrapped, spec.joint_speed)
+            except ValueError as exc:
+                self.env.close()
+                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
         self._obs: Any = None
         self._ended = False
         self.TRUE_POS_NAMES: list[str] = []
@@ -228,7 +239,11 @@ class GymSource:
         # An episode may end on its last action; only an action after the end spoils it.
         if self._ended:
             raise EpisodeEnded
-        self._obs, _, terminated, truncated, _ = self.env.step(unscale_actions(action, self.low, self.high))
+        if self.joint_control is not None:
+            env_action = self.joint_control.control(action)
+        else:
+            env_action = unscale_actions(action, self.low, self.high)
+        self._obs, _, terminated, truncated, _ = self.env.step(env_action)
         self._ended = bool(terminated or truncated)
 
     def render(self) -> np.ndarray:
@@ -303,7 +318,9 @@ class GymSource:
                 "low": self.low.tolist(),
                 "high": self.high.tolist(),
                 "to_env": "env action = low + (a + 1) / 2 * (high - low)",
-            },
+            }
+            if self.joint_control is None
+            else self.joint_control.manifest(),
             "true_pos_fn": self.spec.true_pos,
             "true_pos_names": list(self.TRUE_POS_NAMES),
             "true_pos_dim": self.true_pos_dim,

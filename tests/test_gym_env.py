@@ -237,3 +237,41 @@ def test_resize_and_action_scale() -> None:
     scaled = scale_actions(env_actions, low, high)
     np.testing.assert_allclose(scaled, [[-1.0, -0.5, 0.0], [0.5, 1.0, 0.0]])
     np.testing.assert_allclose(unscale_actions(scaled, low, high), env_actions, atol=1e-6)
+
+
+def test_joint_velocity_control_makes_the_joints_follow_the_action(tmp_path: Path) -> None:
+    """A torque-driven arm collected with --control joint-velocity: each recorded action is the speed
+    its joints reach (sim/gym_control.py), so qvel in the next state tracks action * joint_speed."""
+    out = tmp_path / "reacher"
+    argv = ["--env", "gym:Reacher-v5", "--episodes", "3", "--length", "6", "--size", "16"]
+    control = ["--control", "joint-velocity", "--joint-speed", "3", "--action-repeat", "3"]
+    assert main([*argv, *control, "--out", str(out)]) == 0
+    ds = Dataset.open(out)
+    assert ds.manifest["action_scale"]["kind"] == "joint-velocity"
+    assert ds.manifest["action_scale"]["joint_speed"] == 3.0
+    eps = ds.load()
+    qvel = eps["states"][:, 1:, 6:8]  # Reacher-v5's observation: cos, sin, target, qvel, tip - target
+    target = 3.0 * eps["actions"]
+    # A P loop closing half the error per env step: within ~15 % after 3 steps, the coupling aside.
+    assert np.abs(qvel - target).mean() < 0.25 * np.abs(target).mean()
+    # The env's own torques, the same draws: the joints' speeds are anything but the actions'.
+    assert main([*argv, "--action-repeat", "3", "--out", str(tmp_path / "torque")]) == 0
+    torque = Dataset.open(tmp_path / "torque").load()["states"][:, 1:, 6:8]
+    assert np.abs(torque - target).mean() > 0.5 * np.abs(target).mean()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "gym:test/Dots-v0", "--import", __name__], "needs a MuJoCo env with motors"),
+        (["--env", "reacher"], "--control: only for --env gym:<id>"),
+        (["--env", "gym:Reacher-v5", "--joint-speed", "0"], "--joint-speed must be > 0"),
+    ],
+)
+def test_joint_velocity_control_refuses_what_it_cannot_drive(
+    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [*args, "--control", "joint-velocity", "--episodes", "2", "--length", "2", "--size", "16"]
+    assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err

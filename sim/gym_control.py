@@ -1,0 +1,70 @@
+"""Joint-velocity control of a torque-driven MuJoCo arm: the random action is a target joint speed.
+
+A torque sets a joint's acceleration, so one step of a torque-driven arm (gymnasium's Reacher-v5,
+Pusher-v5) shows mostly the speed it already had, and the action's own share of the motion is a
+second-order term (docs/data.md, "Torque-driven arms"). Our own envs act in velocity (docs/envs.md);
+`dpn collect --control joint-velocity` gives a gym MuJoCo env the same: the recorded action
+a in [-1, 1] is the target speed `a * joint_speed` (rad/s, or m/s on a slide joint) of each actuated
+joint, and before every env step a proportional loop sets the motor's control so that the joint
+closes `GAIN` of its speed error within that step:
+
+    ctrl_i = clip(GAIN * M_ii / (gear_i * dt) * (v*_i - v_i), ctrlrange_i)
+
+M_ii is the joint's diagonal of the mass matrix (armature included) at the current pose, dt the
+env's step. Joints are coupled, so the loop is approximate; what it guarantees is that the frames
+follow the action in the first order, the way DPN's planner reads them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+GAIN = 0.5  # share of the speed error closed per env step: stable (< 2) with coupling to spare
+CONTROLS = ("env", "joint-velocity")
+
+
+class JointVelocityControl:
+    """Turns target joint speeds in [-1, 1] x joint_speed into the motors' controls, one env step at a time."""
+
+    def __init__(self, unwrapped: Any, joint_speed: float) -> None:
+        import mujoco
+
+        model = getattr(unwrapped, "model", None)
+        if model is None or not hasattr(unwrapped, "data") or model.nu == 0:
+            raise ValueError("--control joint-velocity: needs a MuJoCo env with motors (env.unwrapped.model)")
+        joint = mujoco.mjtTrn.mjTRN_JOINT
+        if any(int(t) != joint for t in model.actuator_trntype):
+            raise ValueError("--control joint-velocity: every actuator must drive a joint")
+        if joint_speed <= 0:
+            raise ValueError(f"--joint-speed must be > 0, got {joint_speed}")
+        self._mujoco, self.model, self.data = mujoco, model, unwrapped.data
+        joints = model.actuator_trnid[:, 0]
+        self.dofs = model.jnt_dofadr[joints]
+        self.gear = model.actuator_gear[:, 0].copy()
+        self.low, self.high = model.actuator_ctrlrange[:, 0].copy(), model.actuator_ctrlrange[:, 1].copy()
+        self.dt = float(unwrapped.dt)
+        self.joint_speed = float(joint_speed)
+        self._mass = np.zeros((model.nv, model.nv))
+
+    def control(self, action: np.ndarray) -> np.ndarray:
+        """The motors' controls that drive each joint toward `action * joint_speed` over one env step."""
+        try:
+            self._mujoco.mj_fullM(self.model, self.data, self._mass)  # MuJoCo 4: (m, d, dst)
+        except TypeError:
+            self._mujoco.mj_fullM(self.model, self._mass, self.data.qM)  # MuJoCo 3: (m, dst, qM)
+        inertia = np.diag(self._mass)[self.dofs]
+        target = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * self.joint_speed
+        error = target - self.data.qvel[self.dofs]
+        ctrl = GAIN * inertia / (self.gear * self.dt) * error
+        return np.clip(ctrl, self.low, self.high).astype(np.float32)
+
+    def manifest(self) -> dict[str, Any]:
+        return {
+            "kind": "joint-velocity",
+            "joint_speed": self.joint_speed,
+            "gain": GAIN,
+            "meaning": "action a in [-1, 1]: target speed a * joint_speed of each actuated joint; "
+            "ctrl = clip(gain * M_ii / (gear * dt) * (target - qvel), ctrlrange) before each env step",
+        }
