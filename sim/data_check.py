@@ -238,8 +238,9 @@ def _advice(report: CheckReport) -> list[str]:
             f"the frames move (~{report.displacement:.1f} px per step) but the probe reads little of the "
             f"actions in dims {weak}: too few episodes for it, motion that is not the actions' "
             "(distractors, a moving camera), or actions that set forces or torques, whose step shows "
-            "mostly the speed the scene already had (their share grows with the action repeat); "
-            "experiments/action_visibility.py measures what each dim changes in view (MuJoCo envs)"
+            "mostly the speed the scene already had: on a torque-driven MuJoCo arm, collect with "
+            "`dpn collect --control joint-velocity` (the action becomes a joint speed); "
+            "experiments/action_visibility.py measures what each dim changes in view"
         ]
     advice += [
         f"hold each action for several env steps: dpn collect --action-repeat K (now "

@@ -68,7 +68,7 @@ def test_frames_that_move_without_showing_the_actions_are_not_called_still() -> 
     report = check_arrays(images, np.random.default_rng(1).permutation(actions))
     assert report.verdict != "ok" and not report.little_motion and report.displacement > 1.5
     text = "\n".join(report.lines())
-    assert "the frames move" in text and "barely show" not in text and "action_visibility.py" in text
+    assert "the frames move" in text and "barely show" not in text and "--control joint-velocity" in text
 
 
 def test_a_small_dataset_gets_no_verdict_and_an_old_one_reads_repeat_1(tmp_path: Path) -> None:
