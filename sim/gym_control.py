@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 
 GAIN = 0.5  # share of the speed error closed per env step: stable (< 2) with coupling to spare
-CONTROLS = ("env", "joint-velocity")
 
 
 class JointVelocityControl:

@@ -49,7 +49,7 @@ class GymSpec:
     size: int = 64
     camera: str | None = None
     true_pos: str | None = None
-    control: str = "env"  # sim.gym_control.CONTROLS: the env's own actions, or target joint speeds
+    control: str = "env"  # "env": the env's own actions; "joint-velocity": target joint speeds
     joint_speed: float = 2.0  # with control "joint-velocity": the speed of a = 1
 
     @property
