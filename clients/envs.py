@@ -33,6 +33,10 @@ class GymOptions:
     camera: str | None = None
     goal_distance: str | None = None
     """module:function of the unwrapped env -> true distance to the goal (metres), for evaluation."""
+    control: str = "env"
+    """"env" or "joint-velocity": the actions the dataset was collected in (sim/gym_control.py)."""
+    joint_speed: float = 2.0
+    """With control "joint-velocity": the joint speed of action 1, as collected."""
 
 
 # Keyed by env name: the evaluation callback builds its envs from the name alone.
@@ -92,6 +96,10 @@ def make_gym(name: str, image_size: int, render: bool) -> gym.Env[Any, Any]:
     else:
         import_modules(options.imports)
         env = gym.make(spec.env_id, **spec.env_kwargs)
+    if options.control == "joint-velocity":
+        from sim.gym_control import JointVelocityActions
+
+        env = JointVelocityActions(env, options.joint_speed)
     return GoalDistanceInfo(env, fn, options.goal_distance)
 
 
@@ -111,6 +119,7 @@ def check_gym_flags(config: Any, gym_env: bool) -> None:
             "--import": bool(config.imports),
             "--camera": config.camera is not None,
             "--goal-distance": config.goal_distance is not None,
+            "--control": config.control != "env",
         }
         given = [flag for flag, value in flags.items() if value]
         if given:
@@ -127,6 +136,8 @@ def check_gym_flags(config: Any, gym_env: bool) -> None:
             raise ValueError("--goal-image: required with gym:<id> (the env has no goal image of its own)")
         if config.workers != "none":
             raise ValueError("--workers: gym:<id> envs run in the learner (--workers none)")
+        if config.control == "joint-velocity" and not config.joint_speed > 0:
+            raise ValueError(f"--joint-speed must be > 0, got {config.joint_speed}")
     if config.goal_image is not None and not Path(config.goal_image).is_file():
         raise ValueError(f"--goal-image: {config.goal_image}: no such file")
 

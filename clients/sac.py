@@ -78,6 +78,10 @@ class Config(SacOptions):
     """gym:<id> only: the renderer's camera, by name or integer id (as collected)."""
     goal_distance: str | None = None
     """gym:<id> only, required: module:function of the unwrapped env -> true distance to the goal (m)."""
+    control: Literal["env", "joint-velocity"] = "env"
+    """gym:<id> only: act in the env's own actions, or in target joint speeds (as `dpn collect --control`)."""
+    joint_speed: float = 2.0
+    """gym:<id> with --control joint-velocity: the joint speed of action 1 (rad/s), as collected."""
     reward: str = "http://127.0.0.1:8000"
     """Reward source: the service's URL, 'zenoh' (its queryables, see --zenoh-connect), or 'env' (oracle)."""
     model: str | None = None
@@ -258,8 +262,9 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
         from sim.gym_env import parse_env_kwargs
 
         options = GymOptions(
-            parse_env_kwargs(config.env_kwargs), config.imports, config.camera, config.goal_distance
-        )
+            parse_env_kwargs(config.env_kwargs), config.imports, config.camera, config.goal_distance,
+            config.control, config.joint_speed,
+        )  # fmt: skip
         set_gym_options(config.env, options)
 
     torch.set_num_threads(config.torch_threads)

@@ -17,8 +17,9 @@ follow the action in the first order, the way DPN's planner reads them.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, SupportsFloat
 
+import gymnasium
 import numpy as np
 
 GAIN = 0.5  # share of the speed error closed per env step: stable (< 2) with coupling to spare
@@ -67,3 +68,18 @@ class JointVelocityControl:
             "meaning": "action a in [-1, 1]: target speed a * joint_speed of each actuated joint; "
             "ctrl = clip(gain * M_ii / (gear * dt) * (target - qvel), ctrlrange) before each env step",
         }
+
+
+class JointVelocityActions(gymnasium.Wrapper[Any, np.ndarray, Any, Any]):
+    """The env stepped in target joint speeds in [-1, 1], as `dpn collect --control joint-velocity`
+    recorded its random actions: what `dpn rl --control joint-velocity` gives the policy to act in."""
+
+    def __init__(self, env: gymnasium.Env[Any, Any], joint_speed: float) -> None:
+        super().__init__(env)
+        self.joint_control = JointVelocityControl(env.unwrapped, joint_speed)
+        shape = env.action_space.shape
+        assert shape is not None  # a motor per actuated joint: a 1-D Box
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=shape, dtype=np.float32)
+
+    def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        return self.env.step(self.joint_control.control(action))

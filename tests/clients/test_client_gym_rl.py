@@ -90,6 +90,11 @@ def test_a_model_trained_on_imported_episodes_serves_rewards(tmp_path: Path) -> 
         ({"env_kwargs": "[1]"}, "--env-kwargs: must be a JSON object"),
         ({"goal_image": Path("/no/such.png")}, "--goal-image: /no/such.png: no such file"),
         ({"env": "reacher"}, "--goal-distance: only for --env gym:<id>"),
+        (
+            {"env": "reacher", "goal_distance": None, "control": "joint-velocity"},
+            "--control: only for --env gym:<id>",
+        ),
+        ({"control": "joint-velocity", "joint_speed": 0.0}, "--joint-speed must be > 0"),
     ],
 )
 def test_gym_flags_are_checked(changes: dict[str, object], message: str, tmp_path: Path) -> None:
@@ -99,3 +104,24 @@ def test_gym_flags_are_checked(changes: dict[str, object], message: str, tmp_pat
     values.update(changes)
     with pytest.raises(ValueError, match="^" + re.escape(message)):
         sac.check_config(sac.Config(**values))  # type: ignore[arg-type]
+
+
+def test_the_policy_acts_in_joint_speeds_as_the_dataset_was_collected() -> None:
+    """--control joint-velocity: the env SAC steps takes target joint speeds in [-1, 1] (sim/gym_control.py)."""
+    from clients.envs import GymOptions, make_gym, set_gym_options
+
+    set_gym_options(
+        "gym:Reacher-v5", GymOptions(goal_distance=GOAL_DISTANCE, control="joint-velocity", joint_speed=3.0)
+    )
+    try:
+        env = make_gym("gym:Reacher-v5", 16, render=False)
+        assert (env.action_space.low == -1).all() and (env.action_space.high == 1).all()
+        env.reset(seed=0)
+        action = np.array([0.5, -0.8], np.float32)
+        for _ in range(4):
+            obs, _, _, _, info = env.step(action)
+        np.testing.assert_allclose(obs[6:8], 3.0 * action, rtol=0.2)  # Reacher-v5's qvel
+        assert info["goal_distance"] > 0
+        env.close()
+    finally:
+        set_gym_options("gym:Reacher-v5", GymOptions())
