@@ -124,7 +124,8 @@ def test_the_clis_keep_their_flags_and_sac_defaults(monkeypatch: pytest.MonkeyPa
     bench = importlib.util.module_from_spec(loader)
     monkeypatch.setitem(sys.modules, "bench_rl", bench)
     loader.loader.exec_module(bench)
-    rl = "--buffer-size --camera --env --env-kwargs --follow-active --goal-distance --goal-image --import --model"
+    rl = "--buffer-size --camera --control --env --env-kwargs --follow-active --goal-distance --goal-image --import"
+    rl += " --joint-speed --model"
     rl += " --n-envs --n-workers --namespace --no-follow-active --out --retry-s --reward --reward-transform --seed"
     rl += " --steps --task --torch-threads --version --worker-keys --workers --zenoh-connect"
     rl += " --zenoh-mode --zenoh-tls-ca --zenoh-tls-cert --zenoh-tls-key"
