@@ -21,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
-from sim.gym_control import JointVelocityControl
+from sim.gym_control import JointVelocityActions, JointVelocityControl
 
 PREFIX = "gym:"
 MAX_ATTEMPTS = 20
@@ -212,17 +212,19 @@ class GymSource:
         self.spec = spec
         self.true_pos_fn = load_function(spec.true_pos, "--true-pos") if spec.true_pos else None
         self.env, self.make_kwargs = make_gym_env(spec)
+        self.joint_control: JointVelocityControl | None = None
+        if spec.control == "joint-velocity":
+            # The wrapper `dpn rl` steps too: its actions are the target speeds in [-1, 1] themselves.
+            try:
+                self.env = JointVelocityActions(self.env, spec.joint_speed)
+            except ValueError as exc:
+                self.env.close()
+                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
+            self.joint_control = self.env.joint_control
         box = self.env.action_space
         assert isinstance(box, spaces.Box)  # make_gym_env checked it
         self.low, self.high = box.low.astype(np.float64), box.high.astype(np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=box.shape, dtype=np.float32)
-        self.joint_control = None
-        if spec.control == "joint-velocity":
-            try:
-                self.joint_control = JointVelocityControl(self.env.unwrapped, spec.joint_speed)
-            except ValueError as exc:
-                self.env.close()
-                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
         self._obs: Any = None
         self._ended = False
         self.TRUE_POS_NAMES: list[str] = []
@@ -239,11 +241,7 @@ class GymSource:
         # An episode may end on its last action; only an action after the end spoils it.
         if self._ended:
             raise EpisodeEnded
-        if self.joint_control is not None:
-            env_action = self.joint_control.control(action)
-        else:
-            env_action = unscale_actions(action, self.low, self.high)
-        self._obs, _, terminated, truncated, _ = self.env.step(env_action)
+        self._obs, _, terminated, truncated, _ = self.env.step(unscale_actions(action, self.low, self.high))
         self._ended = bool(terminated or truncated)
 
     def render(self) -> np.ndarray:

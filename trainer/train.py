@@ -42,7 +42,8 @@ __all__ = ["check_config", "parse_config", "resolve_for_dataset", "train", "trai
 
 def resolve_for_dataset(config: TrainConfig, manifest: dict[str, Any]) -> TrainConfig:
     """The fields the trainer fills in from the dataset's manifest: the image size, the latent action
-    size where the config leaves it to the actions (0), and the state size when g joins the state. `dpn experiment` calls it too, to predict what a run will record."""
+    size where the config leaves it to the actions (0), and the state size when g joins the state.
+    `dpn experiment` calls it too, to predict what a run will record."""
     encoder = dataclasses.replace(config.encoder, image_size=int(manifest["image_size"]))
     config = dataclasses.replace(config, encoder=encoder)
     if config.latent_action_dim == 0:
