@@ -99,6 +99,26 @@ def _render_kwargs(spec: GymSpec) -> dict[str, Any]:
     return kwargs
 
 
+class FreesRendererOnClose(gymnasium.Wrapper[Any, Any, Any, Any]):
+    """close() that frees gymnasium's MuJoCo renderer in its own GL context.
+
+    gymnasium's offscreen viewer destroys its GL context on close and leaves its `MjrContext` to the
+    garbage collector, and `mjr_freeContext` deletes framebuffers and textures by id in whichever
+    context is current when it runs: another env's, made since. That env then renders black frames
+    for good (two envs made and closed in one process, then a third: tests/test_gym_env.py).
+    mujoco.Renderer, which our own envs use, frees in its own context already.
+    """
+
+    def close(self) -> None:
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        for viewer in list(getattr(renderer, "_viewers", {}).values()):
+            context = getattr(viewer, "con", None)
+            if context is not None and hasattr(viewer, "make_context_current"):
+                viewer.make_context_current()
+                context.free()
+        super().close()
+
+
 def make_gym_env(spec: GymSpec) -> tuple[gymnasium.Env[Any, Any], dict[str, Any]]:
     """The env rendering rgb_array frames, and the keyword arguments it was made with.
 
@@ -136,6 +156,7 @@ def make_gym_env(spec: GymSpec) -> tuple[gymnasium.Env[Any, Any], dict[str, Any]
             raise
         # gymnasium's MuJoCo renderer aims its free camera at the median of the geoms as they stand at
         # its first render: one render at a fixed reset gives every process (and dpn rl) one camera.
+        env = FreesRendererOnClose(env)
         env.reset(seed=0)
         env.render()
         return env, {k: v for k, v in kwargs.items() if k != "render_mode"}

@@ -275,3 +275,29 @@ def test_joint_velocity_control_refuses_what_it_cannot_drive(
     assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+def test_a_closed_env_collected_later_leaves_the_next_ones_frames_alone() -> None:
+    """gymnasium's viewer frees its MuJoCo render context only when collected, and that free deleted
+    whatever env's framebuffer was current then (FreesRendererOnClose): frames stayed black after."""
+    import gc
+
+    from sim.gym_env import GymSource, GymSpec
+
+    spec = GymSpec("Reacher-v5", size=24)
+    closed = []
+    for _ in range(2):
+        source = GymSource(spec)
+        source.reset(seed=0)
+        source.render()
+        source.close()
+        closed.append(source)
+    source = GymSource(spec)
+    source.reset(seed=0)
+    first = source.render()
+    closed.clear()
+    gc.collect()  # the closed envs' render contexts go now, while the new env's is current
+    again = source.render()
+    source.close()
+    assert first.mean() > 10, "a Reacher-v5 frame is not black"
+    np.testing.assert_array_equal(again, first)
