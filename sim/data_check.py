@@ -63,6 +63,8 @@ class CheckReport:
     """Median step-to-step shift of the moving pixels' centroid, in pixels."""
     r2: list[float]
     """The probe's held-out R^2 per action dim."""
+    joint_speeds: bool = False
+    """Whether the actions are joint speeds already (`dpn collect --control joint-velocity`)."""
     verdicts: list[str] = field(default_factory=list)
     advice: list[str] = field(default_factory=list)
 
@@ -234,14 +236,24 @@ def _advice(report: CheckReport) -> list[str]:
     else:
         # A torque-driven arm (gym's Reacher-v5, Pusher-v5) reads so: its frames move, but one step
         # shows mostly the speed the arm already had (docs/data.md, "Checking a dataset").
-        advice = [
+        moving = (
             f"the frames move (~{report.displacement:.1f} px per step) but the probe reads little of the "
             f"actions in dims {weak}: too few episodes for it, motion that is not the actions' "
-            "(distractors, a moving camera), or actions that set forces or torques, whose step shows "
-            "mostly the speed the scene already had: on a torque-driven MuJoCo arm, collect with "
-            "`dpn collect --control joint-velocity` (the action becomes a joint speed); "
-            "experiments/action_visibility.py measures what each dim changes in view"
-        ]
+            "(distractors, a moving camera), "
+        )
+        if report.joint_speeds:
+            # Joints that lift the arm move it along a top camera's line of sight (docs/data.md).
+            cause = (
+                "or joints whose motion the camera barely sees (a joint that lifts an arm, seen "
+                "from above): an oblique camera, a larger --joint-speed"
+            )
+        else:
+            cause = (
+                "or actions that set forces or torques, whose step shows mostly the speed the scene "
+                "already had: on a torque-driven MuJoCo arm, collect with `dpn collect --control "
+                "joint-velocity` (the action becomes a joint speed)"
+            )
+        advice = [f"{moving}{cause}; experiments/action_visibility.py measures what each dim changes in view"]
     advice += [
         f"hold each action for several env steps: dpn collect --action-repeat K (now "
         f"{report.action_repeat}; K x the motion per recorded step)",
@@ -270,6 +282,7 @@ def check_arrays(
         episodes=len(images), length=int(actions.shape[1]), image_size=int(images.shape[2]),
         action_repeat=int(manifest.get("action_repeat", 1)), mean_abs_diff=mean_abs,
         changed_fraction=changed, displacement=shift, r2=r2,
+        joint_speeds=manifest.get("action_scale", {}).get("kind") == "joint-velocity",
     )  # fmt: skip
     report.verdicts = [
         "?" if not np.isfinite(r) else "ok" if r >= R2_OK else "weak" if r >= R2_WEAK else "none" for r in r2

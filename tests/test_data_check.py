@@ -69,6 +69,10 @@ def test_frames_that_move_without_showing_the_actions_are_not_called_still() -> 
     assert report.verdict != "ok" and not report.little_motion and report.displacement > 1.5
     text = "\n".join(report.lines())
     assert "the frames move" in text and "barely show" not in text and "--control joint-velocity" in text
+    # Actions that are joint speeds already are not sent to the option that made them so.
+    manifest = {"action_scale": {"kind": "joint-velocity", "joint_speed": 2.0}}
+    text = "\n".join(check_arrays(images, np.random.default_rng(1).permutation(actions), manifest).lines())
+    assert "the frames move" in text and "--control" not in text and "oblique camera" in text
 
 
 def test_a_small_dataset_gets_no_verdict_and_an_old_one_reads_repeat_1(tmp_path: Path) -> None:
