@@ -103,6 +103,9 @@ class CollectConfig:
     (torque-driven MuJoCo arms; sim/gym_control.py)"""
     joint_speed: float = 2.0
     """gym:<id> with --control joint-velocity: the joint speed of action 1 (rad/s)"""
+    start_pose: Literal["env", "joint-uniform"] = "env"
+    """gym:<id> only: the env's own start, or each actuated joint at a random angle in the middle half of
+    its range (MuJoCo arms that start straight, at a limit; sim/gym_control.py)"""
     seed: int = 0
     """base seed; episode i depends only on (seed, i)"""
     workers: int = 1
@@ -178,6 +181,7 @@ def _resolve(cfg: CollectConfig) -> CollectConfig:
                 ("--camera", cfg.camera is not None),
                 ("--true-pos", cfg.true_pos is not None),
                 ("--control", cfg.control != "env"),
+                ("--start-pose", cfg.start_pose != "env"),
             )
             if value
         ]
@@ -226,6 +230,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
             cfg.true_pos,
             cfg.control,
             cfg.joint_speed,
+            cfg.start_pose,
         )
         meta, env_id, env_kwargs = _gym_meta(cfg, gym)
     else:

@@ -83,3 +83,54 @@ class JointVelocityActions(gymnasium.Wrapper[Any, np.ndarray, Any, Any]):
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         return self.env.step(self.joint_control.control(action))
+
+
+START_SHARE = 0.5  # the middle half of each joint's range: off its limits, the arm bent
+
+
+class JointStartPose:
+    """`dpn collect --start-pose joint-uniform`: after the env's own reset, every actuated joint's
+    angle is drawn uniformly over the middle START_SHARE of its range, at rest.
+
+    Gymnasium's arms start at one pose (Pusher-v5: straight, with its elbow and wrist at a joint
+    limit), so random actions spend steps pushing into a limit, where the frames show nothing, and a
+    roll about a straight link moves nothing in view (docs/data.md, "Torque-driven arms").
+    """
+
+    def __init__(self, unwrapped: Any) -> None:
+        model = getattr(unwrapped, "model", None)
+        if model is None or not hasattr(unwrapped, "set_state") or not hasattr(unwrapped, "_get_obs"):
+            raise ValueError(
+                "--start-pose joint-uniform: needs a MuJoCo env with set_state and _get_obs (gymnasium's own)"
+            )
+        import mujoco
+
+        if model.nu == 0 or any(int(t) != mujoco.mjtTrn.mjTRN_JOINT for t in model.actuator_trntype):
+            raise ValueError("--start-pose joint-uniform: every actuator must drive a joint")
+        joints = model.actuator_trnid[:, 0]
+        # A joint without limits turns all the way round: its "range" is one turn.
+        limited = model.jnt_limited[joints].astype(bool)
+        low = np.where(limited, model.jnt_range[joints, 0], -np.pi)
+        high = np.where(limited, model.jnt_range[joints, 1], np.pi)
+        margin = (1.0 - START_SHARE) / 2.0 * (high - low)
+        self.low, self.high = low + margin, high - margin
+        self.qpos_index, self.dof_index = model.jnt_qposadr[joints], model.jnt_dofadr[joints]
+        self.unwrapped = unwrapped
+
+    def apply(self) -> Any:
+        """Pose the arm from the env's own seeded generator (reset(seed) fixed it); the new observation."""
+        env = self.unwrapped
+        qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+        qpos[self.qpos_index] = env.np_random.uniform(self.low, self.high)
+        qvel[self.dof_index] = 0.0
+        env.set_state(qpos, qvel)
+        return env._get_obs()
+
+    @staticmethod
+    def manifest() -> dict[str, Any]:
+        return {
+            "kind": "joint-uniform",
+            "share": START_SHARE,
+            "meaning": "after the env's reset, each actuated joint's angle uniform over the middle "
+            "share of its range (one turn if unlimited), its speed 0",
+        }

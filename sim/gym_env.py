@@ -21,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
-from sim.gym_control import JointVelocityActions, JointVelocityControl
+from sim.gym_control import JointStartPose, JointVelocityActions, JointVelocityControl
 
 PREFIX = "gym:"
 MAX_ATTEMPTS = 20
@@ -51,6 +51,7 @@ class GymSpec:
     true_pos: str | None = None
     control: str = "env"  # "env": the env's own actions; "joint-velocity": target joint speeds
     joint_speed: float = 2.0  # with control "joint-velocity": the speed of a = 1
+    start_pose: str = "env"  # "env": the env's own reset; "joint-uniform": sim.gym_control.JointStartPose
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -242,6 +243,13 @@ class GymSource:
                 self.env.close()
                 raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
             self.joint_control = self.env.joint_control
+        self.start_pose: JointStartPose | None = None
+        if spec.start_pose == "joint-uniform":
+            try:
+                self.start_pose = JointStartPose(self.env.unwrapped)
+            except ValueError as exc:
+                self.env.close()
+                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
         box = self.env.action_space
         assert isinstance(box, spaces.Box)  # make_gym_env checked it
         self.low, self.high = box.low.astype(np.float64), box.high.astype(np.float64)
@@ -256,6 +264,8 @@ class GymSource:
 
     def reset(self, seed: int | None = None) -> None:
         self._obs, _ = self.env.reset(seed=seed)
+        if self.start_pose is not None:
+            self._obs = self.start_pose.apply()
         self._ended = False
 
     def step(self, action: np.ndarray) -> None:
@@ -340,6 +350,7 @@ class GymSource:
             }
             if self.joint_control is None
             else self.joint_control.manifest(),
+            "start_pose": None if self.start_pose is None else self.start_pose.manifest(),
             "true_pos_fn": self.spec.true_pos,
             "true_pos_names": list(self.TRUE_POS_NAMES),
             "true_pos_dim": self.true_pos_dim,

@@ -277,6 +277,50 @@ def test_joint_velocity_control_refuses_what_it_cannot_drive(
     assert message in err and "Traceback" not in err
 
 
+def test_start_pose_draws_each_episode_a_pose_inside_the_joint_ranges(tmp_path: Path) -> None:
+    """--start-pose joint-uniform: Pusher-v5 starts straight (every joint at 0, elbow and wrist at a
+    limit); each episode then starts at its own pose in the middle half of the ranges, at rest, and
+    the recorded first state and frame are that pose's."""
+    import mujoco
+
+    from sim.gym_control import START_SHARE
+
+    argv = ["--env", "gym:Pusher-v5", "--episodes", "4", "--length", "2", "--size", "16"]
+    assert main([*argv, "--start-pose", "joint-uniform", "--out", str(tmp_path / "posed")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "own")]) == 0
+    posed, own = Dataset.open(tmp_path / "posed"), Dataset.open(tmp_path / "own")
+    assert posed.manifest["start_pose"]["kind"] == "joint-uniform" and own.manifest["start_pose"] is None
+    start = posed.load()["states"][:, 0]  # Pusher-v5's observation: qpos[:7], qvel[:7], points
+    assert np.abs(own.load()["states"][:, 0, :7]).max() < 0.02  # the env's own start: all but straight
+    model = mujoco.MjModel.from_xml_path(
+        str(Path(gymnasium.__file__).parent / "envs/mujoco/assets/pusher_v5.xml")
+    )
+    joints = model.actuator_trnid[:, 0]
+    low, high = model.jnt_range[joints, 0], model.jnt_range[joints, 1]
+    margin = (1 - START_SHARE) / 2 * (high - low)
+    assert ((start[:, :7] >= low + margin - 1e-6) & (start[:, :7] <= high - margin + 1e-6)).all()
+    assert np.abs(start[:, 7:14]).max() < 1e-6  # at rest
+    assert len({tuple(np.round(q, 4)) for q in start[:, :7]}) == 4  # a pose per episode
+    frames = posed.load()["images"][:, 0]
+    assert not np.array_equal(frames[0], frames[1])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "gym:test/Dots-v0", "--import", __name__], "needs a MuJoCo env with set_state"),
+        (["--env", "pusher"], "--start-pose: only for --env gym:<id>"),
+    ],
+)
+def test_start_pose_refuses_envs_it_cannot_pose(
+    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [*args, "--start-pose", "joint-uniform", "--episodes", "2", "--length", "2", "--size", "16"]
+    assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
 def test_a_closed_env_collected_later_leaves_the_next_ones_frames_alone() -> None:
     """gymnasium's viewer frees its MuJoCo render context only when collected, and that free deleted
     whatever env's framebuffer was current then (FreesRendererOnClose): frames stayed black after."""
