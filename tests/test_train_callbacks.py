@@ -88,3 +88,21 @@ def test_ranks_other_than_0_run_only_what_every_rank_must() -> None:
     assert [type(c) for c in second] == [RanksAgree]
     assert CallbackList(callbacks, Rank(0, 2, 0, 2)).callbacks == callbacks
     assert {Logs, Checkpoint, Export, Validation} <= {type(c) for c in callbacks}
+
+
+def test_predicting_the_training_mean_reads_the_floor_exactly() -> None:
+    """The floor is what the mean action scores on the validation segments themselves: a model that
+    learned nothing reads 1.00 of it, whatever those segments' own variance (once 0.88 on one dim,
+    under the floor warning's bar)."""
+    import numpy as np
+
+    from trainer.train import action_floors
+
+    rng = np.random.default_rng(0)
+    train = rng.uniform(-1, 1, (200, 15, 3))
+    val = rng.uniform(-1, 1, (40, 2, 3)) * np.array([0.8, 1.0, 1.1])  # segments of H = 2
+    per_step, summed = action_floors(train, val, 2)
+    mean = train.reshape(-1, 3).mean(axis=0)
+    np.testing.assert_allclose(((val - mean) ** 2).mean(axis=(0, 1)) / per_step, 1.0)
+    np.testing.assert_allclose(((val.sum(axis=1) - 2 * mean) ** 2).mean(axis=0) / summed, 1.0, rtol=1e-2)
+    assert abs(per_step[0] / train.reshape(-1, 3).var(axis=0)[0] - 0.64) < 0.1  # not the training variance

@@ -54,7 +54,8 @@ class TrainRun:
     episodes: dict[str, np.ndarray]
     train_idx: np.ndarray
     floors: tuple[np.ndarray, np.ndarray]
-    """Var(a_i) per action dim, per step and for H-step sums: the mean-action floor."""
+    """The mean-action floor per action dim, per step and for H-step sums: the validation segments'
+    MSE of the training mean (trainer.train.action_floors; set with them)."""
     val_segments: list[Any]
     log: Callable[[str], None]
     step: int = 0

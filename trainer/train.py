@@ -59,11 +59,18 @@ def resolve_for_dataset(config: TrainConfig, manifest: dict[str, Any]) -> TrainC
     return config
 
 
-def action_floors(actions: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """Var(a_i) per action dim (the MSE of predicting the mean action), and the same for H-step sums."""
-    per_step = actions.reshape(-1, actions.shape[-1]).var(axis=0)
-    windows = np.lib.stride_tricks.sliding_window_view(actions, horizon, axis=1).sum(axis=-1)
-    summed = windows.reshape(-1, actions.shape[-1]).var(axis=0)
+def action_floors(
+    train_actions: np.ndarray, val_actions: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per action dim, the validation MSE of predicting the training mean action: per step, and for
+    H-step sums. On the validation segments themselves, so that a model that learned nothing reads
+    1.00 of it: their own variance differs from the training set's by sampling (512 segments: up to
+    12 % on a dim), and a constant once read 0.88, below the floor warning's bar."""
+    mean = train_actions.reshape(-1, train_actions.shape[-1]).mean(axis=0)
+    windows = np.lib.stride_tricks.sliding_window_view(train_actions, horizon, axis=1).sum(axis=-1)
+    summed_mean = windows.reshape(-1, train_actions.shape[-1]).mean(axis=0)
+    per_step = ((val_actions - mean) ** 2).reshape(-1, val_actions.shape[-1]).mean(axis=0)
+    summed = ((val_actions.sum(axis=1) - summed_mean) ** 2).mean(axis=0)
     return per_step.astype(np.float64), summed.astype(np.float64)
 
 
@@ -133,6 +140,8 @@ def _start(run: TrainRun, val_idx: np.ndarray) -> None:
         val_sampler.sample(min(chunk, config.val_segments - i), val_rng)
         for i in range(0, config.val_segments, chunk)
     ]
+    val_actions = np.concatenate([segment.actions for segment in run.val_segments])
+    run.floors = action_floors(run.episodes["actions"][run.train_idx], val_actions, val_actions.shape[1])
     if config.resume:
         world, fingerprint = run.rank.world_size, run.dataset.fingerprint
         run.step = load_state(run.run_dir, run.method, run.optimizer, run.rng, config, world, fingerprint)
@@ -190,17 +199,16 @@ def train_rank(
 
     run_dir = Path(config.out or Path("runs") / name)
     run_dir.mkdir(parents=True, exist_ok=True)
-    floors = action_floors(episodes["actions"][train_idx], config.horizon)
     optimizer = torch.optim.Adam(method.parameters(), lr=config.lr)
     run = TrainRun(config, rank, name, run_dir, method, optimizer, rng, device, dataset, episodes,
-                   train_idx, floors, val_segments=[], log=log)  # fmt: skip
-    _start(run, val_idx)
+                   train_idx, floors=(np.ones(0), np.ones(0)), val_segments=[], log=log)  # fmt: skip
+    _start(run, val_idx)  # the validation segments, and the floors measured on them
     # A method whose batches carry more than windows (trainer.temporal's goals) brings its own sampler.
     sampler = getattr(method, "segment_sampler", SegmentSampler)(episodes, shard, config.horizon)
     distributed.init(rank, device)
     loss_fn = distributed.wrap(method, device, rank)
     log(f"{config.method} on {config.data} ({len(train_idx)} train / {len(val_idx)} val episodes, "
-        f"{config.encoder.image_size}px), device {device}, floor Var(a) per dim {np.round(floors[0], 4).tolist()}")  # fmt: skip
+        f"{config.encoder.image_size}px), device {device}, mean-action floor per dim {np.round(run.floors[0], 4).tolist()}")  # fmt: skip
     if rank.distributed:
         log(f"data-parallel on {rank.world_size} processes, {len(shard)} training episodes each (rank 0)")
     run.started = time.monotonic()
