@@ -6,7 +6,7 @@ Runs trained before 2026-12-24 divided their validation action MSE by Var(a) of 
 the floor is now the MSE of the training mean on the validation segments themselves
 (trainer.train.action_floors, docs/method.md), which a model that learned nothing reads as 1.00. The
 segments are redrawn as `dpn train` draws them (the split's validation episodes, 512 segments from
-a generator seeded with the training seed + 1, in chunks of 4 x the `cpu` preset's batch of 32, horizon 1), so val.csv's raw `action_mse_d<i>`
+trainer.train.validation_segments with the `cpu` preset's batch of 32, horizon 1), so val.csv's raw `action_mse_d<i>`
 columns can be divided by the new floor without training again.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.dataset import Dataset, SegmentSampler
-from trainer.train import action_floors
+from trainer.train import action_floors, validation_segments
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,10 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     dataset = Dataset.open(args.data, verify=False)
     episodes = dataset.load()
     train, val = dataset.split(0.1, 0)
-    sampler, rng, chunk = SegmentSampler(episodes, val, 1), np.random.default_rng(args.seed + 1), 128
-    segments = [
-        sampler.sample(min(chunk, args.val_segments - i), rng) for i in range(0, args.val_segments, chunk)
-    ]
+    segments = validation_segments(SegmentSampler(episodes, val, 1), args.val_segments, args.seed, 32)
     val_actions = np.concatenate([s.actions for s in segments])
     floor, _ = action_floors(episodes["actions"][train], val_actions, 1)
     old = episodes["actions"][train].reshape(-1, val_actions.shape[-1]).var(axis=0)

@@ -25,6 +25,15 @@ import numpy as np
 GAIN = 0.5  # share of the speed error closed per env step: stable (< 2) with coupling to spare
 
 
+def motor_joints(model: Any, flag: str) -> np.ndarray:
+    """The joint each actuator drives; ValueError naming `flag` unless every actuator drives one."""
+    import mujoco
+
+    if any(int(t) != mujoco.mjtTrn.mjTRN_JOINT for t in model.actuator_trntype):
+        raise ValueError(f"{flag}: every actuator must drive a joint")
+    return np.asarray(model.actuator_trnid[:, 0])
+
+
 class JointVelocityControl:
     """Turns target joint speeds in [-1, 1] x joint_speed into the motors' controls, one env step at a time."""
 
@@ -34,13 +43,10 @@ class JointVelocityControl:
         model = getattr(unwrapped, "model", None)
         if model is None or not hasattr(unwrapped, "data") or model.nu == 0:
             raise ValueError("--control joint-velocity: needs a MuJoCo env with motors (env.unwrapped.model)")
-        joint = mujoco.mjtTrn.mjTRN_JOINT
-        if any(int(t) != joint for t in model.actuator_trntype):
-            raise ValueError("--control joint-velocity: every actuator must drive a joint")
+        joints = motor_joints(model, "--control joint-velocity")
         if joint_speed <= 0:
             raise ValueError(f"--joint-speed must be > 0, got {joint_speed}")
         self._mujoco, self.model, self.data = mujoco, model, unwrapped.data
-        joints = model.actuator_trnid[:, 0]
         self.dofs = model.jnt_dofadr[joints]
         self.gear = model.actuator_gear[:, 0].copy()
         self.low, self.high = model.actuator_ctrlrange[:, 0].copy(), model.actuator_ctrlrange[:, 1].copy()
@@ -94,7 +100,7 @@ class JointStartPose:
 
     Gymnasium's arms start at one pose (Pusher-v5: straight, with its elbow and wrist at a joint
     limit), so random actions spend steps pushing into a limit, where the frames show nothing, and a
-    roll about a straight link moves nothing in view (docs/data.md, "Torque-driven arms").
+    roll about a straight link moves nothing in view (docs/data.md, "Where the arm starts").
     """
 
     def __init__(self, unwrapped: Any) -> None:
@@ -103,11 +109,9 @@ class JointStartPose:
             raise ValueError(
                 "--start-pose joint-uniform: needs a MuJoCo env with set_state and _get_obs (gymnasium's own)"
             )
-        import mujoco
-
-        if model.nu == 0 or any(int(t) != mujoco.mjtTrn.mjTRN_JOINT for t in model.actuator_trntype):
-            raise ValueError("--start-pose joint-uniform: every actuator must drive a joint")
-        joints = model.actuator_trnid[:, 0]
+        if model.nu == 0:
+            raise ValueError("--start-pose joint-uniform: the env has no motors, so no arm to pose")
+        joints = motor_joints(model, "--start-pose joint-uniform")
         # A joint without limits turns all the way round: its "range" is one turn.
         limited = model.jnt_limited[joints].astype(bool)
         low = np.where(limited, model.jnt_range[joints, 0], -np.pi)

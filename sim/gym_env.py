@@ -235,21 +235,17 @@ class GymSource:
         self.true_pos_fn = load_function(spec.true_pos, "--true-pos") if spec.true_pos else None
         self.env, self.make_kwargs = make_gym_env(spec)
         self.joint_control: JointVelocityControl | None = None
-        if spec.control == "joint-velocity":
-            # The wrapper `dpn rl` steps too: its actions are the target speeds in [-1, 1] themselves.
-            try:
-                self.env = JointVelocityActions(self.env, spec.joint_speed)
-            except ValueError as exc:
-                self.env.close()
-                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
-            self.joint_control = self.env.joint_control
         self.start_pose: JointStartPose | None = None
-        if spec.start_pose == "joint-uniform":
-            try:
+        try:
+            if spec.control == "joint-velocity":
+                # The wrapper `dpn rl` steps too: its actions are the target speeds in [-1, 1] themselves.
+                self.env = JointVelocityActions(self.env, spec.joint_speed)
+                self.joint_control = self.env.joint_control
+            if spec.start_pose == "joint-uniform":
                 self.start_pose = JointStartPose(self.env.unwrapped)
-            except ValueError as exc:
-                self.env.close()
-                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
+        except ValueError as exc:
+            self.env.close()
+            raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
         box = self.env.action_space
         assert isinstance(box, spaces.Box)  # make_gym_env checked it
         self.low, self.high = box.low.astype(np.float64), box.high.astype(np.float64)

@@ -260,18 +260,32 @@ def test_joint_velocity_control_makes_the_joints_follow_the_action(tmp_path: Pat
     assert np.abs(torque - target).mean() > 0.5 * np.abs(target).mean()
 
 
+JOINT_VELOCITY = ["--control", "joint-velocity"]
+START_POSE = ["--start-pose", "joint-uniform"]
+
+
 @pytest.mark.parametrize(
-    ("args", "message"),
+    ("option", "args", "message"),
     [
-        (["--env", "gym:test/Dots-v0", "--import", __name__], "needs a MuJoCo env with motors"),
-        (["--env", "reacher"], "--control: only for --env gym:<id>"),
-        (["--env", "gym:Reacher-v5", "--joint-speed", "0"], "--joint-speed must be > 0"),
+        (
+            JOINT_VELOCITY,
+            ["--env", "gym:test/Dots-v0", "--import", __name__],
+            "needs a MuJoCo env with motors",
+        ),
+        (JOINT_VELOCITY, ["--env", "reacher"], "--control: only for --env gym:<id>"),
+        (JOINT_VELOCITY, ["--env", "gym:Reacher-v5", "--joint-speed", "0"], "--joint-speed must be > 0"),
+        (
+            START_POSE,
+            ["--env", "gym:test/Dots-v0", "--import", __name__],
+            "needs a MuJoCo env with set_state",
+        ),
+        (START_POSE, ["--env", "pusher"], "--start-pose: only for --env gym:<id>"),
     ],
 )
-def test_joint_velocity_control_refuses_what_it_cannot_drive(
-    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+def test_arm_options_refuse_what_they_cannot_drive(
+    option: list[str], args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    argv = [*args, "--control", "joint-velocity", "--episodes", "2", "--length", "2", "--size", "16"]
+    argv = [*args, *option, "--episodes", "2", "--length", "2", "--size", "16"]
     assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
@@ -303,22 +317,6 @@ def test_start_pose_draws_each_episode_a_pose_inside_the_joint_ranges(tmp_path: 
     assert len({tuple(np.round(q, 4)) for q in start[:, :7]}) == 4  # a pose per episode
     frames = posed.load()["images"][:, 0]
     assert not np.array_equal(frames[0], frames[1])
-
-
-@pytest.mark.parametrize(
-    ("args", "message"),
-    [
-        (["--env", "gym:test/Dots-v0", "--import", __name__], "needs a MuJoCo env with set_state"),
-        (["--env", "pusher"], "--start-pose: only for --env gym:<id>"),
-    ],
-)
-def test_start_pose_refuses_envs_it_cannot_pose(
-    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    argv = [*args, "--start-pose", "joint-uniform", "--episodes", "2", "--length", "2", "--size", "16"]
-    assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
-    err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err
 
 
 def test_a_closed_env_collected_later_leaves_the_next_ones_frames_alone() -> None:

@@ -130,16 +130,19 @@ def _method(
     return method, distributed.sampling_rng(config.seed, rank)
 
 
+def validation_segments(sampler: Any, count: int, seed: int, batch_size: int) -> list[Any]:
+    """The fixed held-out segments every validation scores: `count` of them from a generator seeded
+    with the training seed + 1, in chunks of 4 batches (the same segments again on --resume)."""
+    rng, chunk = np.random.default_rng(seed + 1), 4 * batch_size
+    return [sampler.sample(min(chunk, count - i), rng) for i in range(0, count, chunk)]
+
+
 def _start(run: TrainRun, val_idx: np.ndarray) -> None:
     """The fixed validation segments, and the state `--resume` (or the weights `--init-from`) names."""
     config = run.config
     make_sampler = getattr(run.method, "segment_sampler", SegmentSampler)
     val_sampler = make_sampler(run.episodes, val_idx, config.horizon)
-    val_rng, chunk = np.random.default_rng(config.seed + 1), 4 * config.batch_size
-    run.val_segments = [
-        val_sampler.sample(min(chunk, config.val_segments - i), val_rng)
-        for i in range(0, config.val_segments, chunk)
-    ]
+    run.val_segments = validation_segments(val_sampler, config.val_segments, config.seed, config.batch_size)
     val_actions = np.concatenate([segment.actions for segment in run.val_segments])
     run.floors = action_floors(run.episodes["actions"][run.train_idx], val_actions, val_actions.shape[1])
     if config.resume:
