@@ -37,8 +37,10 @@ def evaluated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
         collect(["--env", "pusher", "--episodes", "300", "--size", "32", "--seed", "0", "--out", str(data)])
         == 0
     )
-    weight = str(preset_config("manipulation").temporal_weight)  # the preset's term on the tiny preset
-    argv = ["--data", str(data), "--method", "dpn", "--preset", "tiny", "--temporal-weight", weight, "--steps", "600",
+    manipulation = preset_config("manipulation")  # the preset's term on the tiny preset
+    term = ["--temporal-weight", str(manipulation.temporal_weight),
+            "--temporal-future-goals", str(manipulation.temporal_future_goals)]  # fmt: skip
+    argv = ["--data", str(data), "--method", "dpn", "--preset", "tiny", *term, "--steps", "600",
             "--val-every", "600", "--seed", "0", "--repo", str(root / "models"), "--name", "dpn", "--out", str(root / "run")]  # fmt: skip
     assert train(argv) == 0
     out = root / "eval"
@@ -51,8 +53,9 @@ def evaluated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 def test_the_served_distance_ranks_the_target_above_an_untrained_encoders(evaluated: dict[str, Any]) -> None:
     rows = {row["method"]: row["spearman"] for row in evaluated["metrics"]["rows"]}
     trained, control = rows["dpn"], rows["control"]
-    # Measured at weight 10: 0.97 / 0.97 (training seed 1: 0.83 / 0.85) against the control's 0.42 / 0.43;
-    # at weight 1, 0.85 / 0.88 and seed 1 0.28 / 0.27; without the term (300 steps) 0.07 / 0.18.
+    # Measured with the preset's goal mix (0.25): 0.94 / 0.96 (training seed 1: 0.91 / 0.94) against the
+    # control's 0.42 / 0.43; with HILP's (0.625) 0.97 / 0.97 and seed 1 0.83 / 0.85; at weight 1, 0.85 / 0.88
+    # and seed 1 0.28 / 0.27; without the term (300 steps) 0.07 / 0.18.
     for column in ("pairs", "goals"):
         assert trained[column] > control[column] + 0.15, (column, trained, control)
         assert trained[column] > 0.6, (column, trained)

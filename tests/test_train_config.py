@@ -80,7 +80,8 @@ def test_presets_are_the_values_they_were() -> None:
             config_dict(preset_config("manipulation", method)),
         )
         changed = {k for k in now if now[k] != cpu[k]}
-        assert changed <= {"preset", "steps", "point_motion_power", "temporal_weight"}, (method, changed)
+        manipulation = {"preset", "steps", "point_motion_power", "temporal_weight", "temporal_future_goals"}
+        assert changed <= manipulation, (method, changed)
         assert now["steps"] == 3000 and (method != "dpn" or now["temporal_weight"] > 0), method
     # A preset may turn an added option on (fail-fast: a run that learns never trips it, cpu.toml).
     assert preset_config("cpu").fail_fast_fraction == 0.3 and preset_config("tiny").fail_fast_fraction == 0.0
@@ -179,6 +180,7 @@ def test_help_shows_the_choices_and_the_methods_own_group(capsys: pytest.Capture
     for group in ("encoder options", "validation options", "dpn options"):
         assert group in text
     assert "--beta" in text and "--n-plan-steps" in text and "--vae-beta" not in text
+    assert "temporal options" in text and "--temporal-expectile" in text  # the step-count term's
     vae = help_text(capsys, "--method", "vae")
     assert "vae options" in vae and "--vae-beta" in vae
     assert "dpn options" not in vae and "--beta " not in vae and "--temporal-expectile" not in vae
@@ -223,3 +225,6 @@ def test_method_options_keep_their_names_and_shared_ones_apply_to_both() -> None
     assert (config.n_plan_steps, config.encoder.channels, config.val_every) == (3, (8, 8, 8, 8), 7)
     # The other methods' options keep the preset's values: every run records every field.
     assert config_dict(parse_config(["--method", "vae"])) == config_dict(preset_config("cpu", "vae"))
+    # DPN's step-count term is the temporal method's loss: its options are DPN's flags too.
+    config = parse_config(["--preset", "manipulation", "--temporal-future-goals", "0.25"])
+    assert (config.method, config.temporal_weight, config.temporal_future_goals) == ("dpn", 10.0, 0.25)

@@ -78,6 +78,8 @@ class Args(TrainingOptions, RunOptions):
 class DPNArgs(Args):
     dpn: Annotated[DPNOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=DPNOptions)
     """DPN: the planner, the latent dynamics g, the inference net q and the action decoder h."""
+    temporal: Annotated[TemporalOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=TemporalOptions)
+    """DPN's step-count term (with --temporal-weight > 0): the temporal method's TD loss and its head."""
 
 
 @dataclass(frozen=True)
@@ -127,7 +129,7 @@ def _flag(argv: list[str], name: str, default: str) -> str:
 def _groups(cls: type[Args]) -> dict[str, type]:
     """The fields of `cls` that hold an option group (validation, the method's), by name."""
     hints = typing.get_type_hints(cls)
-    kinds = (ValidationOptions, *METHOD_OPTIONS.values())
+    kinds = (ValidationOptions, *(g for groups in METHOD_OPTIONS.values() for g in groups))
     return {f.name: hints[f.name] for f in dataclasses.fields(cls) if hints[f.name] in kinds}
 
 
@@ -159,10 +161,11 @@ def from_args(args: Args, base: TrainConfig) -> TrainConfig:
 
 def _refuse_foreign_flags(argv: list[str], method: str) -> None:
     """A field the trainer fills in, or another method's option, given as a flag: one line."""
-    own = option_names(METHOD_OPTIONS[method]) if method in METHOD_OPTIONS else set()
+    names = {m: {n for group in groups for n in option_names(group)} for m, groups in METHOD_OPTIONS.items()}
+    own = names.get(typing.cast(MethodName, method), set())
     owners: dict[str, list[str]] = {}
-    for other, group in METHOD_OPTIONS.items():
-        for name in option_names(group) - own:
+    for other, theirs in names.items():
+        for name in theirs - own:
             owners.setdefault(name.replace("_", "-"), []).append(other)
     for arg in argv:
         if not arg.startswith("--"):

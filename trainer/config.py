@@ -215,11 +215,12 @@ class TrainConfig(
 
 # Each method's own options; a method absent takes none. The fields of the other methods' groups
 # keep their preset values, so every run records every field.
-METHOD_OPTIONS: dict[MethodName, type] = {
-    "dpn": DPNOptions,
-    "inverse": InverseOptions,
-    "vae": VAEOptions,
-    "temporal": TemporalOptions,
+METHOD_OPTIONS: dict[MethodName, tuple[type, ...]] = {
+    # DPN's step-count term (--temporal-weight) is the temporal method's loss, with its options.
+    "dpn": (DPNOptions, TemporalOptions),
+    "inverse": (InverseOptions,),
+    "vae": (VAEOptions,),
+    "temporal": (TemporalOptions,),
 }
 
 
