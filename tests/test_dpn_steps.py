@@ -77,6 +77,9 @@ def test_the_manipulation_preset_turns_the_term_on_and_bad_settings_are_refused(
     config = preset_config("manipulation")
     assert config.temporal_weight > 0 and config.point_motion_power == 0
     assert preset_config("cpu").temporal_weight == 0
+    # Most goals from other episodes, the only ones whose step counts need the pusher's target
+    # (docs/method.md, "Goals from other episodes"); the cpu preset keeps HILP's mix.
+    assert config.temporal_future_goals < 0.5 < preset_config("cpu").temporal_future_goals
     for change, message in (
         ({"horizon": 3}, "--horizon 1"),
         ({"point_motion_power": 4.0}, "--point-motion-power 0"),
