@@ -60,12 +60,16 @@ def export_control(like: Path, init: int, repo: Path) -> dict[str, object]:
 
 
 def export_model(folder: Path, name: str, repo: Path) -> dict[str, object]:
-    """A version folder copied in as `repo`/NAME/1 (kept if it exists); its served identity."""
-    target = version_path(repo, name, 1)
+    """A version folder copied in as `repo`/NAME/<its version> (kept if it exists); its served identity.
+
+    The copy keeps the folder's version number: the service refuses a manifest whose version is not
+    its folder's."""
+    version = int(folder.name)
+    target = version_path(repo, name, version)
     if not target.exists():
         load_version(folder)  # refuses a folder whose weights do not match its manifest
         shutil.copytree(folder, target)
-    return {"version": 1, "weights_sha256": sha256_file(target / "encoder.safetensors")}
+    return {"version": version, "weights_sha256": sha256_file(target / "encoder.safetensors")}
 
 
 def final_distance(folder: Path) -> float:
@@ -106,7 +110,7 @@ def main() -> int:
                 spec,
                 method=name,
                 model=name,
-                version=1,
+                version=int(str(identity["version"])),
                 weights_sha256=str(identity["weights_sha256"]),
                 zenoh_connect=(str(service.zenoh_endpoint),),
             )
