@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 import torch
 import tyro
+from serve_batching import batching_rows
 from serve_ceiling import Ceiling
 from serve_load import (  # a sibling module: bench/ is on sys.path when run as a script
     Row,
@@ -298,7 +299,7 @@ def run(cfg: Config) -> dict[str, Any]:
             (r, p, b): i for i, (r, p, b) in enumerate((r, p, b) for r, p in combos for b in cfg.batch_sizes)
         }
         rows = sorted(ceiling.rows() + served, key=lambda r: order[(r.runtime, r.precision, r.batch)])
-        batching = batching_rows(repo, cfg, ceiling)
+        batching = batching_rows(repo, cfg, ceiling, combinations(cfg))
         error = bf16_error(repo, cfg)
     info["load_avg_at_end"] = load_avg()
     print(f"machine: {info}")
@@ -335,67 +336,6 @@ def print_tls(rows: list[Row], cfg: Config) -> None:
             f"before; median of {cfg.repeats} alternating repeats)",
             rows,
         )
-
-
-def batching_rows(repo: Path, cfg: Config, ceiling: Ceiling) -> list[Row]:
-    """Per precision, the "off" and "on" servers run side by side; repeats alternate off, on.
-
-    The "forward" rows are the in-process forward pass at batch 1 ("off") and at batch `clients`
-    ("on"): what batching could give if a request cost nothing but its share of the pass.
-    """
-    image = images_of(1, cfg.image_size)[0]
-    rows: list[Row] = []
-    for runtime, precision in combinations(cfg):
-        with ExitStack() as stack:
-            dpn = {
-                label: stack.enter_context(dpn_serve(repo, cfg, precision, max_batch, None, runtime))
-                for label, max_batch in (("off", 1), ("on", 64))
-            }
-            lit = {}
-            if cfg.litserve and runtime == "torch":
-                lit = {
-                    label: stack.enter_context(litserve(repo, cfg, precision, max_batch))
-                    for label, max_batch in (("off", 1), ("on", 16))
-                }
-            runs: dict[str, list[Row]] = {}
-            for _ in range(cfg.repeats):
-                for label, batch in (("off", 1), ("on", cfg.clients)):
-                    forward = ceiling.measure(precision, batch, runtime)
-                    name = f"forward {label}"
-                    runs.setdefault(name, []).append(
-                        Row(
-                            name,
-                            precision,
-                            batch,
-                            forward.images_per_s,
-                            forward.p50_ms,
-                            forward.p99_ms,
-                            forward.calls,
-                        )
-                    )
-                for label, (port, session) in dpn.items():
-                    for path in ("http-npy", "zenoh"):
-                        if path == "zenoh":
-                            lat, elapsed = concurrent_zenoh(session, image[None], cfg.clients, cfg.seconds)
-                        else:
-                            lat, elapsed = concurrent_http(port, path, image[None], cfg.clients, cfg.seconds)
-                        name = f"{path} {label}"
-                        runs.setdefault(name, []).append(summarize(name, precision, 1, lat, elapsed))
-                for label, port in lit.items():
-                    lat, elapsed = concurrent_http(
-                        port, "litserve-npy", image[None], cfg.clients, cfg.seconds
-                    )
-                    name = f"litserve {label}"
-                    runs.setdefault(name, []).append(summarize(name, precision, 1, lat, elapsed))
-            for name, reps in runs.items():
-                # Each "on" repeat over the "off" repeat run just before it.
-                off = runs[name.replace(" on", " off")]
-                for on_rep, off_rep in zip(reps, off, strict=True):
-                    on_rep.ratio = on_rep.images_per_s / off_rep.images_per_s
-                for rep in reps:
-                    rep.runtime = runtime
-                rows.append(median_row(reps))
-    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
