@@ -84,6 +84,7 @@ def test_the_manipulation_preset_turns_the_term_on_and_bad_settings_are_refused(
         ({"horizon": 3}, "--horizon 1"),
         ({"point_motion_power": 4.0}, "--point-motion-power 0"),
         ({"temporal_weight": -1.0}, ">= 0"),
+        ({"temporal_future_goals": 1.5}, "--temporal-future-goals 1.5 is out of range"),
     ):
         bad = dataclasses.replace(config, state_dim=4, **change)  # type: ignore[arg-type]
         with pytest.raises(MethodUnavailable, match=message):

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from metric.encoder import EncoderConfig
 from trainer.methods import Batch, MethodUnavailable
-from trainer.temporal import frozen_copy, polyak, step_count_checks, step_count_terms
+from trainer.temporal import check_temporal_options, frozen_copy, polyak, step_count_checks, step_count_terms
 
 if TYPE_CHECKING:
     from trainer.config import TrainConfig
@@ -29,6 +29,7 @@ def served_encoder_config(config: TrainConfig, horizon: int) -> EncoderConfig:
         raise MethodUnavailable(f"dpn: --temporal-weight {config.temporal_weight} must be >= 0")
     if config.temporal_weight == 0:
         return config.encoder
+    check_temporal_options(config, "dpn")  # the term is the temporal method's loss, with its options
     for ok, why in (
         (horizon == 1, f"learns from single steps (--horizon 1), got --horizon {horizon}"),
         (config.encoder.feature_points, "needs feature points (conv_softargmax, head_dim 0)"),

@@ -107,6 +107,19 @@ def frozen_copy(encoder: torch.nn.Module) -> torch.nn.Module:
     return target
 
 
+def check_temporal_options(cfg: Any, method: str) -> None:
+    """MethodUnavailable (one usage line from `dpn train`) naming the first `--temporal-*` option out of range."""
+    for flag, value, ok in (
+        ("--temporal-expectile", cfg.temporal_expectile, 0.0 < cfg.temporal_expectile < 1.0),
+        ("--temporal-discount", cfg.temporal_discount, 0.0 < cfg.temporal_discount < 1.0),
+        ("--temporal-future-goals", cfg.temporal_future_goals, 0.0 <= cfg.temporal_future_goals <= 1.0),
+        ("--temporal-target-ema", cfg.temporal_target_ema, 0.0 < cfg.temporal_target_ema <= 1.0),
+        ("--temporal-head-dim", cfg.temporal_head_dim, cfg.temporal_head_dim >= 0),
+    ):
+        if not ok:
+            raise MethodUnavailable(f"{method}: {flag} {value} is out of range")
+
+
 def step_count_terms(
     encoder: torch.nn.Module, target: torch.nn.Module, batch: Batch, delta: float, gamma: float, tau: float
 ) -> tuple[Tensor, Tensor, dict[str, float]]:
@@ -155,15 +168,7 @@ class TemporalDistance(Method):
             raise MethodUnavailable(
                 f"temporal learns from single steps (--horizon 1), got --horizon {horizon}"
             )
-        for flag, value, ok in (
-            ("--temporal-expectile", cfg.temporal_expectile, 0.0 < cfg.temporal_expectile < 1.0),
-            ("--temporal-discount", cfg.temporal_discount, 0.0 < cfg.temporal_discount < 1.0),
-            ("--temporal-future-goals", cfg.temporal_future_goals, 0.0 <= cfg.temporal_future_goals <= 1.0),
-            ("--temporal-target-ema", cfg.temporal_target_ema, 0.0 < cfg.temporal_target_ema <= 1.0),
-            ("--temporal-head-dim", cfg.temporal_head_dim, cfg.temporal_head_dim >= 0),
-        ):
-            if not ok:  # MethodUnavailable: `dpn train` reports it as one usage line
-                raise MethodUnavailable(f"temporal: {flag} {value} is out of range")
+        check_temporal_options(cfg, "temporal")
         base: EncoderConfig = cfg.encoder
         if base.kind != "conv_softargmax":
             raise MethodUnavailable(f"temporal needs a conv_softargmax encoder, got kind {base.kind!r}")
