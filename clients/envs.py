@@ -37,6 +37,8 @@ class GymOptions:
     """"env" or "joint-velocity": the actions the dataset was collected in (sim/gym_control.py)."""
     joint_speed: float = 2.0
     """With control "joint-velocity": the joint speed of action 1, as collected."""
+    views: str | None = None
+    """A JSON list of free cameras tiled into one frame (sim/gym_views.py), as collected."""
 
 
 # Keyed by env name: the evaluation callback builds its envs from the name alone.
@@ -89,7 +91,9 @@ def make_gym(name: str, image_size: int, render: bool) -> gym.Env[Any, Any]:
         raise ValueError(f"--goal-distance: {name} has no goal distance of its own; name a module:function")
     fn = load_function(options.goal_distance, "--goal-distance")
     env_id = name.removeprefix(GYM_PREFIX)
-    spec = GymSpec(env_id, options.env_kwargs_json, options.imports, image_size, options.camera)
+    spec = GymSpec(
+        env_id, options.env_kwargs_json, options.imports, image_size, options.camera, views=options.views
+    )
     if render:
         env, _ = make_gym_env(spec)
         env = SquareFrames(env, image_size)
@@ -118,6 +122,7 @@ def check_gym_flags(config: Any, gym_env: bool) -> None:
             "--env-kwargs": config.env_kwargs not in ("", "{}"),
             "--import": bool(config.imports),
             "--camera": config.camera is not None,
+            "--views": config.views is not None,
             "--goal-distance": config.goal_distance is not None,
             "--control": config.control != "env",
         }
@@ -126,8 +131,11 @@ def check_gym_flags(config: Any, gym_env: bool) -> None:
             raise ValueError(f"{given[0]}: only for --env gym:<id> ({config.env} has its own)")
     else:
         from sim.gym_env import parse_env_kwargs
+        from sim.gym_views import parse_views
 
         parse_env_kwargs(config.env_kwargs)
+        if config.views is not None:
+            parse_views(config.views)
         if config.goal_distance is None:
             raise ValueError(
                 "--goal-distance: required with gym:<id> (module:function, true distance to the goal)"

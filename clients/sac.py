@@ -76,6 +76,8 @@ class Config(SacOptions):
     """gym:<id> only: modules to import first (ones that register the env)."""
     camera: str | None = None
     """gym:<id> only: the renderer's camera, by name or integer id (as collected)."""
+    views: str | None = None
+    """gym:<id> only: the free cameras tiled into one frame, the JSON list `dpn collect --views` took."""
     goal_distance: str | None = None
     """gym:<id> only, required: module:function of the unwrapped env -> true distance to the goal (m)."""
     control: Literal["env", "joint-velocity"] = "env"
@@ -263,7 +265,7 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
 
         options = GymOptions(
             parse_env_kwargs(config.env_kwargs), config.imports, config.camera, config.goal_distance,
-            config.control, config.joint_speed,
+            config.control, config.joint_speed, config.views,
         )  # fmt: skip
         set_gym_options(config.env, options)
 

@@ -42,6 +42,7 @@ from sim.dataset import (
 )
 from sim.episode import collect_episode, episode_rngs
 from sim.gym_env import PREFIX, GymSource, GymSpec, parse_env_kwargs
+from sim.gym_views import parse_views, views_json
 
 __all__ = ["CollectConfig", "collect", "collect_episode", "episode_rngs", "main"]
 
@@ -94,6 +95,9 @@ class CollectConfig:
     """gym:<id> only: modules to import first (ones that register the env)"""
     camera: str | None = None
     """gym:<id> only: the renderer's camera, by name or integer id (MuJoCo envs)"""
+    views: str | None = None
+    """gym:<id> only: a JSON list of free cameras ({"distance", "elevation", "azimuth", "lookat"}) tiled
+    into one frame, in place of --camera (MuJoCo envs; sim/gym_views.py)"""
     true_pos: str | None = None
     """gym:<id> only: module:function of the unwrapped env returning {name: 2-D or 3-D point}, for eval"""
     action_repeat: int = 1
@@ -179,6 +183,7 @@ def _resolve(cfg: CollectConfig) -> CollectConfig:
                 ("--env-kwargs", cfg.env_kwargs not in ("", "{}")),
                 ("--import", bool(cfg.imports)),
                 ("--camera", cfg.camera is not None),
+                ("--views", cfg.views is not None),
                 ("--true-pos", cfg.true_pos is not None),
                 ("--control", cfg.control != "env"),
                 ("--start-pose", cfg.start_pose != "env"),
@@ -231,6 +236,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
             cfg.control,
             cfg.joint_speed,
             cfg.start_pose,
+            None if cfg.views is None else views_json(parse_views(cfg.views)),
         )
         meta, env_id, env_kwargs = _gym_meta(cfg, gym)
     else:

@@ -245,7 +245,7 @@ def _advice(report: CheckReport) -> list[str]:
             # Joints that lift the arm move it along a top camera's line of sight (docs/data.md).
             cause = (
                 "or joints whose motion the camera barely sees (a joint that lifts an arm, seen "
-                "from above): an oblique camera, a larger --joint-speed"
+                "from above): an oblique camera or several (--views), a larger --joint-speed"
             )
         else:
             cause = (

@@ -22,6 +22,7 @@ from gymnasium import spaces
 from PIL import Image
 
 from sim.gym_control import JointStartPose, JointVelocityActions, JointVelocityControl
+from sim.gym_views import TiledViews, parse_views
 
 PREFIX = "gym:"
 MAX_ATTEMPTS = 20
@@ -52,6 +53,7 @@ class GymSpec:
     control: str = "env"  # "env": the env's own actions; "joint-velocity": target joint speeds
     joint_speed: float = 2.0  # with control "joint-velocity": the speed of a = 1
     start_pose: str = "env"  # "env": the env's own reset; "joint-uniform": sim.gym_control.JointStartPose
+    views: str | None = None  # JSON list of free cameras tiled into one frame (sim/gym_views.py)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -127,6 +129,9 @@ def make_gym_env(spec: GymSpec) -> tuple[gymnasium.Env[Any, Any], dict[str, Any]
     do); an env that refuses them is made without the size, and frames are resized instead.
     """
     import_modules(spec.imports)
+    views = parse_views(spec.views) if spec.views is not None else None
+    if views is not None and spec.camera is not None:
+        raise GymEnvError("--views: renders its own cameras; give --views or --camera, not both")
     if spec.env_id not in gymnasium.registry:
         close = [k for k in gymnasium.registry if k.lower().startswith(spec.env_id.lower()[:4])][:8]
         hint = f" (similar: {', '.join(close)})" if close else ""
@@ -158,6 +163,12 @@ def make_gym_env(spec: GymSpec) -> tuple[gymnasium.Env[Any, Any], dict[str, Any]
         # gymnasium's MuJoCo renderer aims its free camera at the median of the geoms as they stand at
         # its first render: one render at a fixed reset gives every process (and dpn rl) one camera.
         env = FreesRendererOnClose(env)
+        if views is not None:
+            try:
+                env = TiledViews(env, spec.size, views)
+            except ValueError as exc:
+                env.close()
+                raise GymEnvError(f"{exc} (gym:{spec.env_id})") from None
         env.reset(seed=0)
         env.render()
         return env, {k: v for k, v in kwargs.items() if k != "render_mode"}
@@ -334,6 +345,7 @@ class GymSource:
             "env_render_mode": "rgb_array",
             "imports": list(self.spec.imports),
             "camera": self.spec.camera,
+            "views": None if self.spec.views is None else json.loads(self.spec.views),
             "rendered_size": list(frame.shape[:2]),
             "resize": None if frame.shape[:2] == (self.spec.size, self.spec.size) else RESIZE,
             "action_dim": int(self.low.shape[0]),

@@ -95,6 +95,8 @@ def test_a_model_trained_on_imported_episodes_serves_rewards(tmp_path: Path) -> 
             "--control: only for --env gym:<id>",
         ),
         ({"control": "joint-velocity", "joint_speed": 0.0}, "--joint-speed must be > 0"),
+        ({"views": "[]"}, "--views: must be a JSON list"),
+        ({"env": "reacher", "goal_distance": None, "views": "[]"}, "--views: only for --env gym:<id>"),
     ],
 )
 def test_gym_flags_are_checked(changes: dict[str, object], message: str, tmp_path: Path) -> None:
@@ -124,4 +126,29 @@ def test_the_policy_acts_in_joint_speeds_as_the_dataset_was_collected() -> None:
         assert info["goal_distance"] > 0
         env.close()
     finally:
+        set_gym_options("gym:Reacher-v5", GymOptions())
+
+
+def test_sac_renders_the_views_the_dataset_was_collected_with() -> None:
+    """--views: the frames the reward is asked for are the tiles `dpn collect --views` recorded."""
+    from clients.envs import GymOptions, make_gym, set_gym_options
+    from sim.gym_env import GymSource, GymSpec
+
+    views = json.dumps([
+        {"distance": 0.6, "elevation": -90, "azimuth": 90, "lookat": [0, 0, 0]},
+        {"distance": 0.5, "elevation": -30, "azimuth": 0, "lookat": [0, 0, 0]},
+    ])  # fmt: skip
+    set_gym_options("gym:Reacher-v5", GymOptions(goal_distance=GOAL_DISTANCE, views=views))
+    source = GymSource(GymSpec("Reacher-v5", size=16, views=views))
+    try:
+        env = make_gym("gym:Reacher-v5", 16, render=True)
+        env.reset(seed=3)
+        source.reset(seed=3)
+        frame = env.render()
+        assert frame.shape == (16, 16, 3)
+        np.testing.assert_array_equal(frame, source.render())
+        assert not np.array_equal(frame[:, :8], frame[:, 8:])
+        env.close()
+    finally:
+        source.close()
         set_gym_options("gym:Reacher-v5", GymOptions())
