@@ -144,7 +144,7 @@ def test_sac_renders_the_views_the_dataset_was_collected_with() -> None:
         env = make_gym("gym:Reacher-v5", 16, render=True)
         env.reset(seed=3)
         source.reset(seed=3)
-        frame = env.render()
+        frame = np.asarray(env.render())
         assert frame.shape == (16, 16, 3)
         np.testing.assert_array_equal(frame, source.render())
         assert not np.array_equal(frame[:, :8], frame[:, 8:])
