@@ -44,6 +44,7 @@ def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarra
         control="joint-velocity" if joint_velocity else "env",
         joint_speed=float(control.get("joint_speed", 2.0)),
         start_pose=(manifest.get("start_pose") or {}).get("kind", "env"),
+        views=json.dumps(manifest["views"]) if manifest.get("views") else None,
     )
     source = GymSource(spec)  # the collection's own action semantics: scaled, or target joint speeds
     unwrapped = source.env.unwrapped

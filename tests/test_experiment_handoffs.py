@@ -127,7 +127,7 @@ def test_the_clis_keep_their_flags_and_sac_defaults(monkeypatch: pytest.MonkeyPa
     rl = "--buffer-size --camera --control --env --env-kwargs --follow-active --goal-distance --goal-image --import"
     rl += " --joint-speed --model"
     rl += " --n-envs --n-workers --namespace --no-follow-active --out --retry-s --reward --reward-transform --seed"
-    rl += " --steps --task --torch-threads --version --worker-keys --workers --zenoh-connect"
+    rl += " --steps --task --torch-threads --version --views --worker-keys --workers --zenoh-connect"
     rl += " --zenoh-mode --zenoh-tls-ca --zenoh-tls-cert --zenoh-tls-key"
     experiment = (
         "--data --data-seed --env --episodes --jobs --length --methods --no-oracle --oracle --out --preset"
