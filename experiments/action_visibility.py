@@ -20,22 +20,22 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from sim.gym_env import GymSource, GymSpec
 
 
-def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarray, np.ndarray]:
-    """(a random step's mean frame change, per dim the flip's mean change, per dim its changed-pixel share)."""
-    manifest = json.loads((data / "dataset.json").read_text())
+def collection_spec(manifest: dict[str, Any], data: Path) -> GymSpec:
+    """The env `dpn collect` recorded `data` from (camera or views, actions, start pose), no time limit."""
     if not str(manifest.get("env", "")).startswith("gym:"):
         raise SystemExit(f"--data {data}: not a `dpn collect --env gym:<id>` dataset")
     # The step budget of one trial outlasts an episode's: lift the env's time limit for the probe.
     kwargs = {k: v for k, v in manifest["env_kwargs"].items() if k not in ("width", "height")}
     control = manifest.get("action_scale", {})
     joint_velocity = control.get("kind") == "joint-velocity"
-    spec = GymSpec(
+    return GymSpec(
         manifest["env_id"],
         json.dumps({**kwargs, "max_episode_steps": 10**6}),
         tuple(manifest.get("imports", [])),
@@ -46,6 +46,12 @@ def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarra
         start_pose=(manifest.get("start_pose") or {}).get("kind", "env"),
         views=json.dumps(manifest["views"]) if manifest.get("views") else None,
     )
+
+
+def visibility(data: Path, trials: int, seed: int = 0) -> tuple[float, np.ndarray, np.ndarray]:
+    """(a random step's mean frame change, per dim the flip's mean change, per dim its changed-pixel share)."""
+    manifest = json.loads((data / "dataset.json").read_text())
+    spec = collection_spec(manifest, data)
     source = GymSource(spec)  # the collection's own action semantics: scaled, or target joint speeds
     unwrapped = source.env.unwrapped
     if not hasattr(unwrapped, "set_state"):

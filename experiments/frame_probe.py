@@ -41,8 +41,10 @@ class FrameProbe(nn.Module):
         return self.head(torch.cat([self.convs(frames), state], dim=1))
 
 
-def probe(data: Path, steps: int, use_state: bool, seed: int = 0) -> list[tuple[int, np.ndarray]]:
-    """(step, MSE / floor per action dim) every 1,000 steps."""
+def probe(
+    data: Path, steps: int, use_state: bool, seed: int = 0, every: int = 1000
+) -> list[tuple[int, np.ndarray]]:
+    """(step, MSE / floor per action dim) every `every` steps."""
     torch.manual_seed(seed)
     dataset = Dataset.open(data, verify=False)
     episodes = dataset.load()
@@ -70,7 +72,7 @@ def probe(data: Path, steps: int, use_state: bool, seed: int = 0) -> list[tuple[
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        if step % 1000 == 0:
+        if step % every == 0:
             with torch.no_grad():
                 scores.append((step, (((model(x_val, s_val) - a_val) ** 2).mean(0) / floor).numpy()))
     return scores
@@ -82,9 +84,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=4000, help="Adam steps of 64 pairs")
     parser.add_argument("--state", action="store_true", help="join s_t, as DPN's join_state does")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--every", type=int, default=1000, help="score on the held-out steps every N steps")
     args = parser.parse_args(argv)
+    if not 1 <= args.every <= args.steps:
+        parser.error(f"--every must be in 1..--steps ({args.steps}), got {args.every}")
     torch.set_num_threads(1)
-    scores = probe(args.data, args.steps, args.state, args.seed)
+    scores = probe(args.data, args.steps, args.state, args.seed, args.every)
     for step, ratio in scores:
         print(f"step {step}: MSE / floor per dim " + ", ".join(f"{r:.2f}" for r in ratio))
     best = np.min(np.stack([r for _, r in scores]), axis=0)
