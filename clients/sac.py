@@ -12,7 +12,7 @@ models exported today; docs/service.md, "The served reward"); `paper` (-exp(Hube
 `neg-distance` asks the service for that one instead. The oracle ignores it.
 
 `--env gym:<id>`: any registered gymnasium env, built as `dpn collect` built it (`--env-kwargs`,
-`--import`, `--camera`); the policy sees its own observation, the goal is `--goal-image`, and
+`--import`, `--camera` or `--views`); the policy sees its own observation, the goal is `--goal-image`, and
 progress is judged by the user's `--goal-distance` function, since such an env knows no goal.
 """
 
