@@ -77,7 +77,7 @@ class Config(SacOptions):
     camera: str | None = None
     """gym:<id> only: the renderer's camera, by name or integer id (as collected)."""
     views: str | None = None
-    """gym:<id> only: the free cameras tiled into one frame, the JSON list `dpn collect --views` took."""
+    """gym:<id> only: the free cameras tiled into one frame, the JSON list (or .json file) `dpn collect --views` took."""
     goal_distance: str | None = None
     """gym:<id> only, required: module:function of the unwrapped env -> true distance to the goal (m)."""
     control: Literal["env", "joint-velocity"] = "env"
@@ -262,10 +262,12 @@ def train(config: Config, callbacks: Sequence[BaseCallback] = ()) -> dict[str, A
     check_config(config)
     if config.env.startswith(GYM_PREFIX):
         from sim.gym_env import parse_env_kwargs
+        from sim.gym_views import parse_views, views_json
 
+        views = None if config.views is None else views_json(parse_views(config.views))
         options = GymOptions(
             parse_env_kwargs(config.env_kwargs), config.imports, config.camera, config.goal_distance,
-            config.control, config.joint_speed, config.views,
+            config.control, config.joint_speed, views,
         )  # fmt: skip
         set_gym_options(config.env, options)
 

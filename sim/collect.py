@@ -96,8 +96,8 @@ class CollectConfig:
     camera: str | None = None
     """gym:<id> only: the renderer's camera, by name or integer id (MuJoCo envs)"""
     views: str | None = None
-    """gym:<id> only: a JSON list of free cameras ({"distance", "elevation", "azimuth", "lookat"}) tiled
-    into one frame, in place of --camera (MuJoCo envs; sim/gym_views.py)"""
+    """gym:<id> only: a JSON list of free cameras ({"distance", "elevation", "azimuth", "lookat"}), or a
+    .json file of one, tiled into one frame in place of --camera (MuJoCo envs; sim/gym_views.py)"""
     true_pos: str | None = None
     """gym:<id> only: module:function of the unwrapped env returning {name: 2-D or 3-D point}, for eval"""
     action_repeat: int = 1

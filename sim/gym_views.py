@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import gymnasium
@@ -62,7 +63,14 @@ def _view(item: Any, index: int) -> FreeView:
 
 
 def parse_views(text: str) -> tuple[FreeView, ...]:
-    """`--views` (a JSON list of free cameras) as FreeViews; a ValueError naming the flag otherwise."""
+    """`--views` (a JSON list of free cameras, or a .json file holding one) as FreeViews; a ValueError
+    naming the flag otherwise."""
+    if text.strip().endswith(".json") and not text.lstrip().startswith("["):
+        path = Path(text.strip())
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ValueError(f"--views {str(path)[:200]}: cannot be read ({exc.strerror})") from None
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:

@@ -38,6 +38,16 @@ def test_each_view_is_one_tile_in_the_order_given(tmp_path: Path) -> None:
     assert left[:, 1:].std(axis=(0, 1)).max() > 0  # and the arm moves in them
 
 
+def test_views_from_a_json_file_are_the_same_cameras(tmp_path: Path) -> None:
+    inline = _collect(tmp_path / "inline", [TOP, SIDE])
+    file = tmp_path / "views.json"
+    file.write_text(json.dumps([TOP, SIDE], indent=2))
+    assert main([*BASE, "--out", str(tmp_path / "file"), "--views", str(file)]) == 0
+    from_file = Dataset.open(tmp_path / "file")
+    assert from_file.manifest["views"] == inline.manifest["views"]  # the manifest holds the cameras
+    np.testing.assert_array_equal(_frames(from_file), _frames(inline))
+
+
 def test_a_grid_cell_without_a_view_stays_black_and_the_manifest_records_the_views(tmp_path: Path) -> None:
     data = _collect(tmp_path / "three", [TOP, SIDE, TOP])
     frames = _frames(data)
@@ -73,6 +83,7 @@ def test_grid_is_the_squarest_that_holds_the_views() -> None:
         (["--views", json.dumps([{**TOP, "lookat": [0, 1]}])], "lookat must be a list of 3 finite numbers"),
         (["--views", json.dumps([TOP, SIDE, TOP]), "--size", "33"], "--size 33: 3 views tile as 2 x 2"),
         (["--views", json.dumps([TOP]), "--camera", "-1"], "give --views or --camera, not both"),
+        (["--views", "/no/such/views.json"], "--views /no/such/views.json: cannot be read (No such file"),
         (["--env", "reacher", "--views", json.dumps([TOP])], "--views: only for --env gym:<id>"),
     ],
 )

@@ -96,6 +96,7 @@ def test_a_model_trained_on_imported_episodes_serves_rewards(tmp_path: Path) -> 
         ),
         ({"control": "joint-velocity", "joint_speed": 0.0}, "--joint-speed must be > 0"),
         ({"views": "[]"}, "--views: must be a JSON list"),
+        ({"views": "/no/such/views.json"}, "--views /no/such/views.json: cannot be read"),
         ({"env": "reacher", "goal_distance": None, "views": "[]"}, "--views: only for --env gym:<id>"),
     ],
 )
