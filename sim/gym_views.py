@@ -32,6 +32,11 @@ class FreeView:
     lookat: tuple[float, float, float]
 
 
+def _finite_number(value: Any) -> bool:
+    """A JSON number that is finite (JSON's true and false are not numbers here)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _view(item: Any, index: int) -> FreeView:
     where = f"--views: view {index}"
     if not isinstance(item, dict):
@@ -43,20 +48,13 @@ def _view(item: Any, index: int) -> FreeView:
         raise ValueError(f"{where}: {what} (fields: {', '.join(FIELDS)})")
     numbers = {}
     for name in ("distance", "elevation", "azimuth"):
-        value = item[name]
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        if not _finite_number(item[name]):
             raise ValueError(f"{where}: {name} must be a finite number")
-        numbers[name] = float(value)
+        numbers[name] = float(item[name])
     if not numbers["distance"] > 0:
         raise ValueError(f"{where}: distance must be > 0, got {numbers['distance']}")
     lookat = item["lookat"]
-    if (
-        not isinstance(lookat, list)
-        or len(lookat) != 3
-        or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in lookat
-        )
-    ):
+    if not isinstance(lookat, list) or len(lookat) != 3 or not all(map(_finite_number, lookat)):
         raise ValueError(f"{where}: lookat must be a list of 3 finite numbers")
     lookat_xyz = (float(lookat[0]), float(lookat[1]), float(lookat[2]))
     return FreeView(numbers["distance"], numbers["elevation"], numbers["azimuth"], lookat_xyz)
@@ -116,9 +114,8 @@ class TiledViews(gymnasium.Wrapper[Any, Any, Any, Any]):
         check_tiling(len(views), size)
         import mujoco
 
-        self.size, self.views = size, views
-        self.rows, self.cols = grid(len(views))
-        self.tile_h, self.tile_w = size // self.rows, size // self.cols
+        rows, self.cols = grid(len(views))
+        self.size, self.tile_h, self.tile_w = size, size // rows, size // self.cols
         # The offscreen buffer must hold a tile; the model's default (640 x 480) already does.
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.tile_w)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.tile_h)

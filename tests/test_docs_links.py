@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
+from types import ModuleType
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.utils.scripts import ROOT, load_script
 
 
-def _checker():  # docs/ is not a package: load the script by path
-    spec = importlib.util.spec_from_file_location("check_links", ROOT / "docs" / "check_links.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def _checker() -> ModuleType:  # docs/ is not a package: load the script by path
+    return load_script("docs/check_links.py")
 
 
 def test_every_relative_link_resolves() -> None:

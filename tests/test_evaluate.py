@@ -313,14 +313,9 @@ def test_models_that_held_out_different_episodes_are_not_scored_together(
 
 def _ceiling_script() -> types.ModuleType:
     """docs/reacher_metric_ceiling.py, a script rather than a package module, loaded from its path."""
-    import importlib.util
+    from tests.utils.scripts import load_script
 
-    path = Path(__file__).resolve().parent.parent / "docs" / "reacher_metric_ceiling.py"
-    spec = importlib.util.spec_from_file_location("reacher_metric_ceiling", path)
-    assert spec is not None and spec.loader is not None
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    return script
+    return load_script("docs/reacher_metric_ceiling.py")
 
 
 def test_point_norms_of_the_ceiling_script_reduce_per_point_displacements() -> None:

@@ -1,4 +1,4 @@
-"""Scripts outside the packages (experiments/, bench/) loaded as modules, for tests that call them."""
+"""Scripts outside the packages (experiments/, docs/, bench/) loaded as modules, for tests that call them."""
 
 from __future__ import annotations
 
